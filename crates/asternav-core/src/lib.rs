@@ -1,0 +1,16 @@
+//! AsterNav core library: everything the drone and the training side share, in pure Rust.
+//!
+//! - [`optics`] owns the physical model of the camera: lens and sensor, apertures (coded
+//!   masks, open disc, pinhole), point-spread functions (geometric and wave optics), the
+//!   structured-light projector and the sensor's noise.
+//! - [`bank`] owns the PSF bank (the paper's "calibration set"): simulating it from the
+//!   optics, and saving, loading and validating it on disk.
+//!
+//! Python reaches this crate only through the thin `asternav-py` bindings.
+
+pub mod bank;
+pub mod error;
+pub mod image_io;
+pub mod optics;
+
+pub use error::{Error, Result};
