@@ -220,7 +220,7 @@ impl PsfBank {
         }
         let encoding = manifest.encoding;
         validate_encoding(encoding).map_err(|reason| Error::invalid("encoding", reason))?;
-        let images = images.mapv(|v| encoding.decode(encoding.encode(v)));
+        let images = images.mapv_into(|v| encoding.decode(encoding.encode(v)));
         manifest.width_px = Some(width as u32);
         manifest.height_px = Some(height as u32);
         let mut bank = Self { manifest, images };

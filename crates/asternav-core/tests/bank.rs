@@ -1,5 +1,8 @@
 //! PSF bank: simulation, bit-exact round trips, and every kind of bad input on load.
 
+// Test helpers panic on setup failures by design.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
+
 use std::fs;
 use std::path::Path;
 

@@ -138,7 +138,7 @@ impl Aperture {
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let grid = crop_to_open(cells).ok_or_else(|| Error::Image {
+        let grid = crop_to_open(&cells).ok_or_else(|| Error::Image {
             path: path.to_path_buf(),
             reason: "mask has no open (non-black) pixel".into(),
         })?;
@@ -150,11 +150,11 @@ impl Aperture {
     }
 
     fn from_rows(name: &str, rows: &[&str]) -> Self {
-        let cells = rows
+        let cells: Vec<Vec<f32>> = rows
             .iter()
             .map(|row| row.bytes().map(|b| f32::from(b == b'1')).collect())
             .collect();
-        let grid = crop_to_open(cells).unwrap_or_default();
+        let grid = crop_to_open(&cells).unwrap_or_default();
         Self {
             name: name.into(),
             shape: Shape::Grid(grid),
@@ -231,7 +231,7 @@ impl Aperture {
 }
 
 /// Crops a cell grid to the bounding box of its open cells; `None` when nothing is open.
-fn crop_to_open(cells: Vec<Vec<f32>>) -> Option<Vec<Vec<f32>>> {
+fn crop_to_open(cells: &[Vec<f32>]) -> Option<Vec<Vec<f32>>> {
     let open_rows: Vec<usize> = (0..cells.len())
         .filter(|&r| cells[r].iter().any(|&t| t > 0.0))
         .collect();

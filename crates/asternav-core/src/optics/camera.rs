@@ -195,7 +195,7 @@ impl Sensor {
                 ),
             ));
         }
-        if self.working_width_px % 32 != 0 || self.working_height_px % 32 != 0 {
+        if !self.working_width_px.is_multiple_of(32) || !self.working_height_px.is_multiple_of(32) {
             return Err(Error::invalid(
                 "working_width_px",
                 format!(

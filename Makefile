@@ -1,0 +1,41 @@
+# The single entry point for people and CI. `make help` lists the targets.
+# VENV and CARGO_TARGET_DIR may be overridden (CI keeps both in a cache outside the clone).
+
+VENV ?= .venv
+PYTHON ?= python3
+BIN := $(VENV)/bin
+OUT ?= out
+APERTURES := coded open pinhole
+
+.PHONY: help install run banks test test-rust test-python lint
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+
+install: ## create the virtual environment and build and install asternav (Rust extension included)
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check "maturin>=1.16,<2"
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-build-isolation -e '.[dev]'
+
+run: install banks ## install, then run the main job on its defaults
+
+banks: ## simulate the default coded, open and pinhole banks and draw their contact sheets
+	@for aperture in $(APERTURES); do \
+		$(BIN)/asternav bank simulate --aperture $$aperture --out $(OUT)/banks/$$aperture \
+			--overwrite --sheet $(OUT)/banks/$$aperture.png || exit 1; \
+	done
+
+test: install lint test-rust test-python ## install, then run every check and test
+
+lint: ## formatting and lints, Rust and Python
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --locked -- -D warnings
+	$(BIN)/ruff check py
+	$(BIN)/ruff format --check py
+	$(BIN)/mypy
+
+test-rust: ## Rust unit and integration tests of the core
+	cargo test -p asternav-core --locked
+
+test-python: ## pytest through the bindings
+	$(BIN)/python -m pytest
