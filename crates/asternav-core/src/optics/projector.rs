@@ -358,6 +358,45 @@ mod tests {
     }
 
     #[test]
+    fn pattern_image_peaks_become_dot_directions() {
+        // Three dots in a 9x5 image spanning 90°x50°: pixel centres map linearly to angles.
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("pattern.png");
+        let mut pixels = ndarray::Array2::<u16>::zeros((5, 9));
+        pixels[[2, 4]] = 60000; // centre: straight ahead
+        pixels[[0, 0]] = 50000; // top-left pixel centre: (−40°, −20°)
+        pixels[[4, 8]] = 40000; // bottom-right: (40°, 20°)
+        pixels[[4, 7]] = 35000; // a shoulder of the bottom-right dot, not a peak
+        crate::image_io::write_gray16_png(&path, &pixels).expect("png");
+        let projector = Projector {
+            pattern: DotPatternSpec::Image {
+                path,
+                field_x_deg: 90.0,
+                field_y_deg: 50.0,
+            },
+            ..Projector::default()
+        };
+        let dots = projector.directions().expect("pattern");
+        let angles: Vec<(f64, f64)> = dots
+            .iter()
+            .map(|d| {
+                (
+                    (d.x / d.z).atan().to_degrees(),
+                    (d.y / d.z).atan().to_degrees(),
+                )
+            })
+            .collect();
+        let expected = [(-40.0, -20.0), (0.0, 0.0), (40.0, 20.0)];
+        assert_eq!(angles.len(), 3, "{angles:?}");
+        for ((ax, ay), (ex, ey)) in angles.iter().zip(expected) {
+            assert!(
+                (ax - ex).abs() < 1e-9 && (ay - ey).abs() < 1e-9,
+                "{angles:?}"
+            );
+        }
+    }
+
+    #[test]
     fn dot_signal_falls_as_albedo_over_z_squared() {
         let camera = Camera::default();
         let projector = Projector::default();
