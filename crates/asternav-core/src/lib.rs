@@ -5,6 +5,7 @@
 //!   structured-light projector and the sensor's noise.
 //! - [`bank`] owns the PSF bank (the paper's "calibration set"): simulating it from the
 //!   optics, and saving, loading and validating it on disk.
+//! - [`synth`] owns the synthetic training-data generator (paper Eq. 3 and 4, randomised).
 //!
 //! Python reaches this crate only through the thin `asternav-py` bindings.
 
@@ -12,5 +13,6 @@ pub mod bank;
 pub mod error;
 pub mod image_io;
 pub mod optics;
+pub mod synth;
 
 pub use error::{Error, Result};
