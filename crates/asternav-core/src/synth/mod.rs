@@ -516,16 +516,7 @@ impl Generator {
         valid: &mut [bool],
         record: &mut SampleRecord,
     ) {
-        let pixels = self.height * self.width;
-        assert!(
-            image.len() == pixels && depth.len() == pixels && valid.len() == pixels,
-            "sample slices must hold {pixels} pixels"
-        );
-        assert_eq!(
-            scratch.size,
-            (self.height, self.width),
-            "scratch of another size"
-        );
+        // `render_record` checks the slice and scratch sizes.
         let mut scene = stage_rng(seed, index, STAGE_SCENE);
         self.draw_scene(&mut scene, seed, index, record);
         self.render_record(record, scratch, image, depth, valid);
