@@ -40,17 +40,14 @@ fn bank_from_images(depths_m: Vec<f64>, images: Array3<f32>, spec: Option<BankSp
 
 /// Every randomisation and noise source off; geometry, α, crops and flips still random.
 fn clean_config() -> SynthConfig {
+    let defaults = SynthConfig::default();
     SynthConfig {
         gaussian_sigma: [0.0, 0.0],
-        sensor_noise: false,
-        laser_gain: [1.0, 1.0],
-        exposure_gain: [1.0, 1.0],
-        dot_dropout_prob: 0.0,
-        vignetting: [0.0, 0.0],
-        hot_pixel_rate: 0.0,
-        soft_edge_px: [0.0, 0.0],
         w_ref: [0.02, 0.1],
-        ..SynthConfig::default()
+        alpha: defaults.alpha,
+        alpha_log_uniform: defaults.alpha_log_uniform,
+        random_flips: defaults.random_flips,
+        ..SynthConfig::paper()
     }
 }
 
