@@ -15,7 +15,7 @@ help: ## list the targets
 install: ## create the virtual environment and build and install asternav (Rust extension included)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check "maturin>=1.16,<2"
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-build-isolation -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-build-isolation -e '.[dev,train]'
 
 run: install banks ## install, then run the main job on its defaults
 

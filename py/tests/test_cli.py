@@ -57,3 +57,38 @@ def test_bad_depth_list_is_a_usage_error() -> None:
     done = asternav("bank", "simulate", "--out", "x", "--depths", "1.0:0.5")
     assert done.returncode == 2
     assert "depth" in done.stderr
+
+
+def test_generate_dataset_and_preview(tmp_path: Path, saved_bank: Path) -> None:
+    out, preview = tmp_path / "ds", tmp_path / "preview.png"
+    args = ["generate", "--bank", str(saved_bank), "--count", "6", "--shard-size", "4"]
+    done = asternav(*args, "--out", str(out), "--preview", str(preview), "--preview-count", "4")
+    assert done.returncode == 0, done.stderr
+    assert "6 of 6 samples in 2 shards" in done.stdout
+    assert preview.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "generate" in done.stderr  # the progress bar
+    again = asternav(*args, "--out", str(out), "--quiet")
+    assert again.returncode == 0, again.stderr
+    clash = asternav(*args, "--out", str(out), "--seed", "1")
+    assert clash.returncode == 2
+    assert "already holds a different dataset" in clash.stderr
+
+
+def test_generate_with_a_config_file(tmp_path: Path, saved_bank: Path) -> None:
+    config = tmp_path / "synth.toml"
+    config.write_text("alpha = [0.5, 1.0]\nwidth_px = 64\nheight_px = 48\n")
+    out = tmp_path / "ds"
+    done = asternav(
+        "generate", "--bank", str(saved_bank), "--count", "2", "--out", str(out),
+        "--config", str(config), "--preset", "paper", "--quiet",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    manifest = (out / "dataset.json").read_text()
+    assert '"alpha": [\n      0.5,\n      1.0\n    ]' in manifest
+    bad = tmp_path / "bad.toml"
+    bad.write_text("alpha = [2.0, 1.0]\n")
+    done = asternav("generate", "--bank", str(saved_bank), "--preview", str(tmp_path / "p.png"),
+                    "--config", str(bad))  # fmt: skip
+    assert done.returncode == 2
+    assert "alpha" in done.stderr
+    assert done.stderr.count("\n") == 1

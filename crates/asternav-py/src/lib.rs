@@ -7,6 +7,8 @@
 // PyO3 extracts arguments as owned values, and `map_err` takes error converters by value.
 #![allow(clippy::needless_pass_by_value)]
 
+mod synth;
+
 use std::path::PathBuf;
 
 use asternav_core::Error;
@@ -36,7 +38,7 @@ create_exception!(
     "A PSF bank, an image file or its folder is unreadable or malformed."
 );
 
-fn to_py(err: Error) -> PyErr {
+pub(crate) fn to_py(err: Error) -> PyErr {
     match err {
         Error::InvalidParameter { .. } | Error::InvalidConfig { .. } => {
             ConfigError::new_err(err.to_string())
@@ -47,7 +49,7 @@ fn to_py(err: Error) -> PyErr {
     }
 }
 
-fn parse_json<T: serde::de::DeserializeOwned + Default>(
+pub(crate) fn parse_json<T: serde::de::DeserializeOwned + Default>(
     what: &'static str,
     json: Option<&str>,
 ) -> PyResult<T> {
@@ -64,7 +66,16 @@ fn parse_json<T: serde::de::DeserializeOwned + Default>(
     )
 }
 
-fn to_json(value: &impl serde::Serialize) -> PyResult<String> {
+pub(crate) fn parse_manifest(json: &str) -> PyResult<BankManifest> {
+    serde_json::from_str(json).map_err(|e| {
+        to_py(Error::InvalidConfig {
+            what: "bank manifest",
+            reason: e.to_string(),
+        })
+    })
+}
+
+pub(crate) fn to_json(value: &impl serde::Serialize) -> PyResult<String> {
     serde_json::to_string(value)
         .map_err(|e| AsterNavError::new_err(format!("cannot serialise: {e}")))
 }
@@ -183,12 +194,7 @@ fn save_bank(
     images: PyReadonlyArray3<'_, f32>,
     overwrite: bool,
 ) -> PyResult<String> {
-    let manifest: BankManifest = serde_json::from_str(manifest_json).map_err(|e| {
-        to_py(Error::InvalidConfig {
-            what: "bank manifest",
-            reason: e.to_string(),
-        })
-    })?;
+    let manifest = parse_manifest(manifest_json)?;
     let images = images.as_array().to_owned();
     let bank = py
         .detach(|| {
@@ -219,5 +225,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(load_bank, m)?)?;
     m.add_function(wrap_pyfunction!(import_bank, m)?)?;
     m.add_function(wrap_pyfunction!(save_bank, m)?)?;
+    synth::register(m)?;
     Ok(())
 }

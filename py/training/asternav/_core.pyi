@@ -33,3 +33,45 @@ def save_bank(
     *,
     overwrite: bool = False,
 ) -> str: ...
+
+FAR_DEPTH_M: float
+
+def synth_config_json(preset: str) -> str: ...
+
+class Generator:
+    def __init__(
+        self, manifest_json: str, images: npt.NDArray[np.float32], config_json: str | None = None
+    ) -> None: ...
+    @property
+    def config_json(self) -> str: ...
+    @property
+    def size(self) -> tuple[int, int]: ...
+    @property
+    def reference_sha256(self) -> str | None: ...
+    def generate(
+        self,
+        *,
+        seed: int,
+        start: int,
+        count: int,
+        threads: int | None = None,
+        records: bool = False,
+    ) -> tuple[
+        npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_], str | None
+    ]: ...
+    def generate_indices(
+        self, *, seed: int, indices: list[int], threads: int | None = None, records: bool = False
+    ) -> tuple[
+        npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_], str | None
+    ]: ...
+    def generate_into(
+        self,
+        image: npt.NDArray[np.float32],
+        depth: npt.NDArray[np.float32],
+        valid: npt.NDArray[np.bool_],
+        *,
+        seed: int,
+        start: int,
+        threads: int | None = None,
+        records: bool = False,
+    ) -> str | None: ...

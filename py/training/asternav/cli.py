@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from asternav import optics
 
@@ -59,6 +62,95 @@ def _draw(bank: optics.Bank, out: Path) -> None:
     print(f"wrote contact sheet {out}")
 
 
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be >= 1")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from err
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _part(text: str) -> tuple[int, int]:
+    """Parses ``J/N``: this process writes shard i when i % N == J."""
+    try:
+        index, count = (int(p) for p in text.split("/"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"bad part {text!r}: expected J/N, e.g. 0/4") from err
+    if not 0 <= index < count:
+        raise argparse.ArgumentTypeError(f"bad part {text!r}: need 0 <= J < N")
+    return index, count
+
+
+def _synth_config(args: argparse.Namespace) -> dict[str, Any]:
+    from asternav import data
+
+    overrides: dict[str, Any] = {}
+    if args.config is not None:
+        try:
+            text = args.config.read_text()
+            loaded = tomllib.loads(text) if args.config.suffix == ".toml" else json.loads(text)
+        except (OSError, ValueError) as err:
+            raise optics.ConfigError(f"{args.config}: unreadable synth config: {err}") from err
+        if not isinstance(loaded, dict):
+            raise optics.ConfigError(f"{args.config}: a synth config must be a table/object")
+        overrides = loaded
+    return data.synth_config(args.preset, **overrides)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from asternav import contact_sheet, data, shards
+
+    if args.out is None and args.preview is None:
+        raise optics.ConfigError("nothing to do: give --out DIR, --preview PNG, or both")
+    bank = optics.load_bank(args.bank)
+    generator = data.Generator(bank, _synth_config(args))
+    if args.out is not None:
+        shards.write_dataset(
+            generator,
+            args.out,
+            count=args.count,
+            seed=args.seed,
+            start=args.start,
+            shard_size=args.shard_size,
+            dtype=args.dtype,
+            part=args.part,
+            bank_path=str(args.bank.resolve()),
+            threads=args.threads,
+            progress=not args.quiet,
+        )
+        done = shards.open_dataset(args.out, require_complete=False)
+        print(
+            f"{args.out}: {done.count} of {args.count} samples in {len(done.shards)} shards"
+            + (f", {len(done.missing)} shards left to other parts" if done.missing else "")
+        )
+    if args.preview is not None:
+        count = min(args.preview_count, args.count)
+        batch = generator.generate(
+            seed=args.seed, start=args.start, count=count, threads=args.threads
+        )
+        args.preview.parent.mkdir(parents=True, exist_ok=True)
+        depths = generator.depths_m
+        contact_sheet.draw_samples(
+            batch,
+            args.preview,
+            depth_range_m=(min(depths), max(depths)),
+            first_index=args.start,
+            title=f"seed {args.seed}, samples {args.start}..{args.start + count - 1}, "
+            f"bank {bank.sha256[:12]}",
+        )
+        print(f"wrote preview {args.preview}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     parser = argparse.ArgumentParser(prog="asternav", description=__doc__)
@@ -96,6 +188,49 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("dir", type=Path)
     show.add_argument("--out", type=Path, required=True, help="PNG to write")
     show.set_defaults(run=_bank_show)
+
+    generate = commands.add_parser(
+        "generate", help="write a sharded synthetic training dataset and/or a preview grid"
+    )
+    generate.add_argument("--bank", type=Path, required=True, help="PSF bank folder")
+    generate.add_argument(
+        "--count", type=_positive_int, default=1000, help="samples (default 1000)"
+    )
+    generate.add_argument(
+        "--out", type=Path, default=None, help="dataset folder to write or resume"
+    )
+    generate.add_argument(
+        "--seed", type=_non_negative_int, default=0, help="dataset seed (default 0)"
+    )
+    generate.add_argument(
+        "--start", type=_non_negative_int, default=0, help="index of the first sample (default 0)"
+    )
+    generate.add_argument(
+        "--preset",
+        choices=["default", "paper"],
+        default="default",
+        help="generator config to start from: training default or the paper's (default: default)",
+    )
+    generate.add_argument(
+        "--config", type=Path, default=None, help="JSON or TOML file of SynthConfig overrides"
+    )
+    generate.add_argument(
+        "--shard-size", type=_positive_int, default=256, help="samples per shard (default 256)"
+    )
+    generate.add_argument("--dtype", choices=["float32", "float16"], default="float32")
+    generate.add_argument(
+        "--part",
+        type=_part,
+        default=(0, 1),
+        help="J/N: write every N-th shard from J (default 0/1)",
+    )
+    generate.add_argument("--threads", type=_positive_int, default=None, help="default: all cores")
+    generate.add_argument("--preview", type=Path, default=None, help="PNG grid of samples to write")
+    generate.add_argument(
+        "--preview-count", type=_positive_int, default=8, help="samples in the preview (default 8)"
+    )
+    generate.add_argument("--quiet", action="store_true", help="no progress bar")
+    generate.set_defaults(run=_generate)
     return parser
 
 

@@ -87,3 +87,54 @@ def draw(bank: Bank, out: str | os.PathLike[str], *, title: str | None = None) -
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def draw_samples(
+    batch: dict[str, Any],
+    out: str | os.PathLike[str],
+    *,
+    depth_range_m: tuple[float, float],
+    first_index: int = 0,
+    columns: int = 4,
+    title: str | None = None,
+) -> None:
+    """Writes a PNG grid of synthetic samples: each image beside its ground-truth depth.
+
+    Images are shown with a square-root stretch to their 99.5th percentile, because dots
+    fall off as 1/Z^2; pixels with no return are drawn black on the depth map.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    images, depths, valid = batch["image"][:, 0], batch["depth"][:, 0], batch["valid"][:, 0]
+    count = len(images)
+    rows = max(1, -(-count // columns))
+    fig, axes = plt.subplots(
+        rows,
+        2 * columns,
+        figsize=(2.0 * 2 * columns, 1.7 * rows + 0.5),
+        squeeze=False,
+        layout="constrained",
+    )
+    for ax in axes.flat:
+        ax.set_axis_off()
+    cmap = plt.get_cmap("viridis_r").with_extremes(bad="black")
+    shown = None
+    for i in range(count):
+        image_ax, depth_ax = (
+            axes[i // columns, 2 * (i % columns)],
+            axes[i // columns, 2 * (i % columns) + 1],
+        )
+        top = float(np.percentile(images[i], 99.5)) or 1.0
+        image_ax.imshow(np.sqrt(np.clip(images[i] / top, 0.0, 1.0)), cmap="gray", vmin=0, vmax=1)
+        image_ax.set_title(f"#{first_index + i} image", fontsize=7)
+        masked = np.ma.masked_where(~valid[i], depths[i])
+        shown = depth_ax.imshow(masked, cmap=cmap, vmin=depth_range_m[0], vmax=depth_range_m[1])
+        depth_ax.set_title("depth (black: far)", fontsize=7)
+    if shown is not None:
+        fig.colorbar(shown, ax=axes, shrink=0.8, aspect=30, label="depth (m)")
+    fig.suptitle(title or f"{count} synthetic samples", fontsize=10)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

@@ -64,7 +64,10 @@ pub struct SynthConfig {
     /// Draw α log-uniformly (uniform in ln α) instead of uniformly, so that dark matte
     /// surfaces are as common per octave as bright ones.
     pub alpha_log_uniform: bool,
-    /// Weight w_ref of the reference image, `[min, max]`, in [0, 1].
+    /// Weight w_ref of the reference image, `[min, max]`, in [0, 1]. The default keeps
+    /// the ambient scene at most about as bright as a white wall's dot peaks at the far
+    /// end of the bank (≈ 0.016 at 2.5 m for the paper's camera); real ambient light in
+    /// the dark (1 mlux to 0.1 lux) is far dimmer still.
     pub w_ref: [f64; 2],
     /// Standard deviation of the added Gaussian noise, linear units, `[min, max]`, in
     /// [0, 0.5].
@@ -121,8 +124,8 @@ impl Default for SynthConfig {
             continuous_depth_prob: 0.0,
             alpha: [0.02, 1.0],
             alpha_log_uniform: true,
-            w_ref: [0.0, 0.1],
-            gaussian_sigma: [0.001, 0.01],
+            w_ref: [0.0, 0.02],
+            gaussian_sigma: [0.0005, 0.005],
             sensor_noise: true,
             laser_gain: [0.25, 2.0],
             exposure_gain: [0.5, 2.0],

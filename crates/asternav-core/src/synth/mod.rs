@@ -60,6 +60,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Poisson, StandardNormal};
 use rayon::prelude::*;
+use serde::Serialize;
 
 pub use config::{MAX_POLYGONS, MAX_VERTICES, ReferenceSource, SynthConfig};
 pub use geometry::{PixelRect, point_in_polygon};
@@ -97,7 +98,7 @@ fn stage_rng(seed: u64, index: u64, stage: u64) -> ChaCha8Rng {
 }
 
 /// One layer of a sample: the background or a polygon.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct LayerRecord {
     /// "Far / no return": no dots, depth [`FAR_DEPTH_M`] (background only).
     pub far: bool,
@@ -143,7 +144,7 @@ impl LayerRecord {
 }
 
 /// Everything drawn for one sample, so that it can be inspected and checked.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
 pub struct SampleRecord {
     /// The seed.
     pub seed: u64,
@@ -237,6 +238,14 @@ impl BatchBuffers {
     pub fn into_arrays(self) -> (Array4<f32>, Array4<f32>, Array4<bool>) {
         (self.image, self.depth, self.valid)
     }
+}
+
+/// Borrowed output slots of one batch (see [`Generator::generate_into`]).
+struct SampleOutputs<'a> {
+    image: &'a mut [f32],
+    depth: &'a mut [f32],
+    valid: &'a mut [bool],
+    records: &'a mut [SampleRecord],
 }
 
 /// A generator prepared for one bank and config: references loaded, dot labels built.
@@ -443,12 +452,68 @@ impl Generator {
         records: &mut [SampleRecord],
         scratch: &mut Vec<Scratch>,
     ) -> Result<()> {
-        let count = records.len();
+        start.checked_add(records.len() as u64).ok_or_else(|| {
+            Error::invalid(
+                "start",
+                format!("start {start} + count {} overflows", records.len()),
+            )
+        })?;
+        let mut outputs = SampleOutputs {
+            image,
+            depth,
+            valid,
+            records,
+        };
+        self.generate_selected(seed, |i| start + i as u64, &mut outputs, scratch)
+    }
+
+    /// As [`Generator::generate_into`], for the samples `indices` (in that order, any
+    /// order and repeats allowed); `records.len()` must equal `indices.len()`. Batched
+    /// random access, e.g. for a shuffling data loader.
+    #[allow(clippy::too_many_arguments)]
+    pub fn generate_indices_into(
+        &self,
+        seed: u64,
+        indices: &[u64],
+        image: &mut [f32],
+        depth: &mut [f32],
+        valid: &mut [bool],
+        records: &mut [SampleRecord],
+        scratch: &mut Vec<Scratch>,
+    ) -> Result<()> {
+        if indices.len() != records.len() {
+            return Err(Error::invalid(
+                "indices",
+                format!(
+                    "{} indices for {} sample records",
+                    indices.len(),
+                    records.len()
+                ),
+            ));
+        }
+        let mut outputs = SampleOutputs {
+            image,
+            depth,
+            valid,
+            records,
+        };
+        self.generate_selected(seed, |i| indices[i], &mut outputs, scratch)
+    }
+
+    /// Generates sample `index_of(i)` into slot `i` of `out`, for every slot, in parallel.
+    fn generate_selected(
+        &self,
+        seed: u64,
+        index_of: impl Fn(usize) -> u64 + Sync,
+        out: &mut SampleOutputs<'_>,
+        scratch: &mut Vec<Scratch>,
+    ) -> Result<()> {
+        let count = out.records.len();
         let pixels = self.height * self.width;
         for (name, len) in [
-            ("image", image.len()),
-            ("depth", depth.len()),
-            ("valid", valid.len()),
+            ("image", out.image.len()),
+            ("depth", out.depth.len()),
+            ("valid", out.valid.len()),
         ] {
             if len != count * pixels {
                 return Err(Error::invalid(
@@ -460,9 +525,6 @@ impl Generator {
                 ));
             }
         }
-        start.checked_add(count as u64).ok_or_else(|| {
-            Error::invalid("start", format!("start {start} + count {count} overflows"))
-        })?;
         if count == 0 {
             return Ok(());
         }
@@ -474,20 +536,19 @@ impl Generator {
         // Contiguous chunks, one per thread, each with its own scratch: no locking and no
         // allocation, and samples cost about the same, so the split stays balanced.
         let per_chunk = count.div_ceil(threads);
-        image
+        out.image
             .par_chunks_mut(per_chunk * pixels)
-            .zip(depth.par_chunks_mut(per_chunk * pixels))
-            .zip(valid.par_chunks_mut(per_chunk * pixels))
-            .zip(records.par_chunks_mut(per_chunk))
+            .zip(out.depth.par_chunks_mut(per_chunk * pixels))
+            .zip(out.valid.par_chunks_mut(per_chunk * pixels))
+            .zip(out.records.par_chunks_mut(per_chunk))
             .zip(scratch.par_iter_mut())
             .enumerate()
             .for_each(|(chunk, ((((image, depth), valid), records), scratch))| {
-                let first = start + (chunk * per_chunk) as u64;
                 for (i, record) in records.iter_mut().enumerate() {
                     let span = i * pixels..(i + 1) * pixels;
                     self.generate_sample(
                         seed,
-                        first + i as u64,
+                        index_of(chunk * per_chunk + i),
                         scratch,
                         &mut image[span.clone()],
                         &mut depth[span.clone()],

@@ -297,6 +297,37 @@ fn regeneration_is_bit_identical_across_batches_and_threads() {
     let into_bits: Vec<u32> = image[..pixels].iter().map(|v| v.to_bits()).collect();
     assert_eq!(into_bits, bits(&wide.image, 4));
     assert_eq!(records[1], wide.records[5]);
+    // An index list in any order gives the same samples in its slots.
+    let mut records = vec![SampleRecord::default(); 2];
+    generator
+        .generate_indices_into(
+            99,
+            &[15, 12],
+            &mut image,
+            &mut depth,
+            &mut valid,
+            &mut records,
+            &mut scratch,
+        )
+        .expect("indices");
+    let first_bits: Vec<u32> = image[..pixels].iter().map(|v| v.to_bits()).collect();
+    let second_bits: Vec<u32> = image[pixels..].iter().map(|v| v.to_bits()).collect();
+    assert_eq!(first_bits, bits(&wide.image, 5));
+    assert_eq!(second_bits, bits(&wide.image, 2));
+    assert_eq!(records[1], wide.records[2]);
+    assert!(
+        generator
+            .generate_indices_into(
+                99,
+                &[1],
+                &mut image,
+                &mut depth,
+                &mut valid,
+                &mut records,
+                &mut scratch
+            )
+            .is_err()
+    );
     let single = sample(&generator, 99, 14);
     let single_bits: Vec<u32> = single.image.iter().map(|v| v.to_bits()).collect();
     assert_eq!(single_bits, bits(&wide.image, 4));
