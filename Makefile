@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 OUT ?= out
 APERTURES := coded open pinhole
 
-.PHONY: help install run banks test test-rust test-python lint
+.PHONY: help install run banks preview dataset bench test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -17,13 +17,23 @@ install: ## create the virtual environment and build and install asternav (Rust 
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check "maturin>=1.16,<2"
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-build-isolation -e '.[dev,train]'
 
-run: install banks ## install, then run the main job on its defaults
+run: install banks preview ## install, then run the main job on its defaults
 
 banks: ## simulate the default coded, open and pinhole banks and draw their contact sheets
 	@for aperture in $(APERTURES); do \
 		$(BIN)/asternav bank simulate --aperture $$aperture --out $(OUT)/banks/$$aperture \
 			--overwrite --sheet $(OUT)/banks/$$aperture.png || exit 1; \
 	done
+
+preview: ## a PNG grid of synthetic training samples from the coded bank
+	$(BIN)/asternav generate --bank $(OUT)/banks/coded --preview $(OUT)/synth-preview.png
+
+dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out/data/synth-1k
+	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
+	$(BIN)/asternav generate --bank $(OUT)/banks/coded --count 1000 --out $(OUT)/data/synth-1k
+
+bench: install ## benchmarks: the generator against NumPy Eq. 3
+	$(BIN)/python py/bench/synth_vs_numpy.py --json $(OUT)/bench/synth.json
 
 test: install lint test-rust test-python ## install, then run every check and test
 
