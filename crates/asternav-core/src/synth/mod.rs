@@ -41,7 +41,9 @@
 //! # Determinism
 //! Sample `k` of seed `s` is a pure function of (s, k, config, bank, reference folder):
 //! each stage (scene, reference, dropout, noise) has its own ChaCha8 generator keyed by
-//! (s, stage) on stream k. Batches split samples over rayon threads, but no sample reads
+//! (s, stage) on stream k; the noise stage, which draws several numbers per pixel, runs a
+//! Xoshiro256++ seeded from its ChaCha8 stream, because ChaCha8 would cost more than the
+//! noise itself. Batches split samples over rayon threads, but no sample reads
 //! another's state, so any batch boundary and thread count gives bit-identical samples.
 //! Because the stages are separate, switching off noise or dropout leaves the scene as it
 //! was.
@@ -59,6 +61,7 @@ use ndarray::Array4;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Poisson, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -685,7 +688,7 @@ impl Generator {
             *value = (scratch.acc[p] + w_ref * scratch.reference[p]) * exposure * shade;
         }
 
-        let mut noise = stage_rng(seed, index, STAGE_NOISE);
+        let mut noise = Xoshiro256PlusPlus::from_rng(&mut stage_rng(seed, index, STAGE_NOISE));
         if self.config.sensor_noise {
             self.sensor.expose(image, &mut noise);
         }

@@ -55,7 +55,8 @@ impl References {
     /// Lattice scratch length the procedural textures need.
     pub(crate) fn lattice_len(height: usize, width: usize) -> usize {
         let cells = |size: usize| (size as f64 / MIN_CELL_PX).ceil() as usize + 2;
-        cells(height) * cells(width)
+        // The lattice, then each lattice row interpolated to the full width.
+        cells(height) * (cells(width) + width)
     }
 
     /// Writes one reference image into `out` (`height × width`, row-major).
@@ -119,16 +120,25 @@ fn value_noise(
         lattice.clear();
         lattice.extend((0..rows * cols).map(|_| rng.random::<f32>()));
         let inv = (1.0 / cell) as f32;
+        // Interpolate every lattice row along x once, then each output row is one lerp
+        // between two of those rows.
+        for gy in 0..rows {
+            for x in 0..width {
+                let fx = x as f32 * inv;
+                let (gx, tx) = (fx as usize, smooth(fx.fract()));
+                let node = &lattice[gy * cols + gx..];
+                let value = node[0] + (node[1] - node[0]) * tx;
+                lattice.push(value);
+            }
+        }
+        let across = &lattice[rows * cols..];
         for y in 0..height {
             let fy = y as f32 * inv;
             let (gy, ty) = (fy as usize, smooth(fy.fract()));
-            let (top, bottom) = (&lattice[gy * cols..], &lattice[(gy + 1) * cols..]);
+            let upper = &across[gy * width..(gy + 1) * width];
+            let lower = &across[(gy + 1) * width..(gy + 2) * width];
             let row = &mut out[y * width..(y + 1) * width];
-            for (x, value) in row.iter_mut().enumerate() {
-                let fx = x as f32 * inv;
-                let (gx, tx) = (fx as usize, smooth(fx.fract()));
-                let upper = top[gx] + (top[gx + 1] - top[gx]) * tx;
-                let lower = bottom[gx] + (bottom[gx + 1] - bottom[gx]) * tx;
+            for ((value, &upper), &lower) in row.iter_mut().zip(upper).zip(lower) {
                 *value += amplitude * (upper + (lower - upper) * ty);
             }
         }
