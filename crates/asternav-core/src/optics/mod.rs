@@ -5,6 +5,7 @@
 pub mod aperture;
 pub mod camera;
 pub mod noise;
+mod poisson;
 pub mod projector;
 pub mod psf;
 

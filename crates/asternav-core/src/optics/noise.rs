@@ -7,9 +7,10 @@
 //! as binning in software does, then converts back to linear.
 
 use rand::Rng;
-use rand_distr::{Distribution, Normal, Poisson};
+use rand_distr::{Distribution, StandardNormal};
 
 use super::camera::Sensor;
+use super::poisson::Poisson;
 
 impl Sensor {
     /// Linear intensity of a raw value: (DN − black) / (white − black). This is the
@@ -35,24 +36,63 @@ impl Sensor {
     }
 
     /// Replaces each expected linear value by one noisy, quantised exposure of it.
+    ///
+    /// Shot noise is drawn exactly (see the private `optics::poisson` module: inversion for
+    /// means below 10 electrons, Hörmann's PTRS above), read noise from the ziggurat
+    /// standard normal, scaled. Per pixel it draws the shot noise, then the read noise, so
+    /// the same `rng` state gives the same frame.
     pub fn expose(&self, linear: &mut [f32], rng: &mut impl Rng) {
         let bins = self.binning_area();
         let readout = &self.readout;
-        let read = Normal::new(0.0, readout.read_noise_e * bins.sqrt()).ok();
+        let black = readout.black_level_dn;
         let white = self.white_level_dn();
-        for value in linear.iter_mut() {
-            let electrons = self.electrons_from_linear(f64::from(*value)).max(0.0) * bins;
-            let shot = if electrons > 0.0 {
-                Poisson::new(electrons).map_or(electrons, |p| p.sample(rng))
-            } else {
-                0.0
-            };
-            let read_e = read.map_or(0.0, |n| n.sample(rng));
-            let mean_e = ((shot + read_e) / bins).min(readout.full_well_e);
-            let mean_dn = readout.black_level_dn + readout.gain_dn_per_e * mean_e;
-            let summed_dn = (mean_dn * bins).round().clamp(0.0, white * bins);
-            *value = self.linear_from_dn(summed_dn / bins) as f32;
+        let gain = readout.gain_dn_per_e;
+        // Everything below is in binned units (sums over the B pixels): electrons of the
+        // working pixel per unit linear, read noise σ_r √B, full well B·FW, and the raw sum.
+        let electrons_per_linear = (white - black) / gain * bins;
+        let read_sigma = readout.read_noise_e * bins.sqrt();
+        let read_sigma = (read_sigma.is_finite() && read_sigma > 0.0).then_some(read_sigma);
+        let full_well = readout.full_well_e * bins;
+        let black_sum = black * bins;
+        let white_sum = white * bins;
+        let linear_per_dn_sum = 1.0 / ((white - black) * bins);
+        let mut shot_noise = [Poisson::default(); CHUNK];
+        for chunk in linear.chunks_mut(CHUNK) {
+            // The sampler's constants for a run of pixels first: this loop has no branch
+            // and vectorises, and keeps the square root and division off the path of the
+            // sampler's accept/reject branches (twice as fast as working them out inline).
+            for (poisson, value) in shot_noise.iter_mut().zip(chunk.iter()) {
+                // `max` also sends NaN to 0.
+                *poisson = Poisson::new((f64::from(*value) * electrons_per_linear).max(0.0));
+            }
+            for (value, poisson) in chunk.iter_mut().zip(&shot_noise) {
+                let shot = poisson.sample(rng);
+                let read_e = read_sigma.map_or(0.0, |sigma| {
+                    let n: f64 = StandardNormal.sample(rng);
+                    sigma * n
+                });
+                let summed_dn = round_half_away(black_sum + gain * (shot + read_e).min(full_well))
+                    .clamp(0.0, white_sum);
+                *value = ((summed_dn - black_sum) * linear_per_dn_sum) as f32;
+            }
         }
+    }
+}
+
+/// Pixels whose shot-noise constants [`Sensor::expose`] works out ahead of sampling.
+const CHUNK: usize = 64;
+
+/// `x.round()` (half away from zero) without the libm call that x86-64's baseline
+/// instruction set needs for it.
+fn round_half_away(x: f64) -> f64 {
+    // From 2⁵² up every f64 is an integer.
+    if x.abs() < 4_503_599_627_370_496.0 {
+        // Truncation towards zero is exact here, and so is the fraction x − t ∈ (−1, 1).
+        let t = x as i64 as f64;
+        let fraction = x - t;
+        t + f64::from(u8::from(fraction >= 0.5)) - f64::from(u8::from(fraction <= -0.5))
+    } else {
+        x
     }
 }
 
@@ -96,5 +136,92 @@ mod tests {
         assert_eq!(sensor.expected_linear(1e9), 1.0);
         assert!((sensor.linear_from_dn(256.0)).abs() < 1e-12);
         assert!((sensor.linear_from_dn(4095.0) - 1.0).abs() < 1e-12);
+    }
+
+    /// Mean and variance of the electrons per full-resolution pixel that `expose` gives
+    /// for `electrons` of signal, over `n` pixels.
+    fn exposure_moments(sensor: &Sensor, electrons: f64, n: usize, seed: u64) -> (f64, f64) {
+        let linear = sensor.expected_linear(electrons) as f32;
+        let mut samples = vec![linear; n];
+        sensor.expose(&mut samples, &mut ChaCha8Rng::seed_from_u64(seed));
+        let values: Vec<f64> = samples
+            .iter()
+            .map(|&v| sensor.electrons_from_linear(f64::from(v)))
+            .collect();
+        let mean = values.iter().sum::<f64>() / n as f64;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+        (mean, var)
+    }
+
+    #[test]
+    fn photon_transfer_holds_from_the_inversion_to_the_rejection_regime() {
+        let sensor = Sensor::default();
+        let bins = sensor.binning_area();
+        let n = 40_000;
+        let quantisation = 1.0 / (12.0 * (sensor.readout.gain_dn_per_e * bins).powi(2));
+        // Binned means of about 1, 9, 11, 1100 and 5.6e5 electrons: both sampler regimes
+        // and the boundary between them.
+        for (i, per_pixel) in [0.01, 0.08, 0.1, 10.0, 5000.0].into_iter().enumerate() {
+            let (mean, var) = exposure_moments(&sensor, per_pixel, n, 30 + i as u64);
+            let expected_var = (per_pixel + 9.0) / bins + quantisation;
+            let se_mean = (expected_var / n as f64).sqrt();
+            assert!(
+                (mean - per_pixel).abs() < 5.0 * se_mean,
+                "{per_pixel} e: mean {mean}"
+            );
+            assert!(
+                (var / expected_var - 1.0).abs() < 5.0 * (2.0 / n as f64).sqrt(),
+                "{per_pixel} e: var {var} vs {expected_var}"
+            );
+        }
+    }
+
+    #[test]
+    fn exposure_saturates_clips_and_repeats() {
+        let sensor = Sensor::default();
+        let mut frame = vec![2.0f32, 1.5, f32::INFINITY, 1e9];
+        sensor.expose(&mut frame, &mut ChaCha8Rng::seed_from_u64(3));
+        assert_eq!(frame, vec![1.0; 4]);
+
+        let floor = sensor.linear_from_dn(0.0);
+        let mut dark = vec![0.0f32, -1.0, f32::NAN, f32::NEG_INFINITY];
+        sensor.expose(&mut dark, &mut ChaCha8Rng::seed_from_u64(3));
+        for v in dark {
+            // Read noise only: a few σ_r √B of 31.7 e⁻ about zero, never below the floor.
+            assert!(f64::from(v) >= floor && v.abs() < 0.01, "{v}");
+        }
+
+        let ramp: Vec<f32> = (0..5000).map(|i| i as f32 / 4000.0).collect();
+        let expose = |seed| {
+            let mut frame = ramp.clone();
+            sensor.expose(&mut frame, &mut ChaCha8Rng::seed_from_u64(seed));
+            frame
+        };
+        assert_eq!(expose(9), expose(9));
+        assert_ne!(expose(9), expose(10));
+        assert!(expose(9).iter().all(|v| (-0.01..=1.0).contains(v)));
+    }
+
+    #[test]
+    fn rounding_matches_std() {
+        for x in [
+            0.0,
+            0.5,
+            -0.5,
+            1.5,
+            2.5,
+            -2.5,
+            0.499_999_999_999_999_94,
+            -0.499_999_999_999_999_94,
+            12_345.678,
+            -12_345.678,
+            4_503_599_627_370_495.5,
+            4.6e15,
+            1e300,
+            -1e300,
+        ] {
+            assert_eq!(round_half_away(x), x.round(), "{x}");
+        }
+        assert!(round_half_away(f64::NAN).is_nan());
     }
 }
