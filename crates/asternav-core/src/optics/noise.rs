@@ -10,7 +10,7 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use super::camera::Sensor;
-use super::poisson::Poisson;
+use super::poisson::{Poisson, ROUNDING_LIMIT, ROUNDING_MAGIC};
 
 impl Sensor {
     /// Linear intensity of a raw value: (DN − black) / (white − black). This is the
@@ -38,8 +38,8 @@ impl Sensor {
     /// Replaces each expected linear value by one noisy, quantised exposure of it.
     ///
     /// Shot noise is drawn exactly (see the private `optics::poisson` module: inversion for
-    /// means below 10 electrons, Hörmann's PTRS above), read noise from the ziggurat
-    /// standard normal, scaled. Per pixel it draws the shot noise, then the read noise, so
+    /// means below 10 electrons per working pixel, Hörmann's PTRS above), read noise from
+    /// the ziggurat standard normal, scaled. Per pixel it draws the shot noise, then the read noise, so
     /// the same `rng` state gives the same frame.
     pub fn expose(&self, linear: &mut [f32], rng: &mut impl Rng) {
         let bins = self.binning_area();
@@ -60,7 +60,7 @@ impl Sensor {
         for chunk in linear.chunks_mut(CHUNK) {
             // The sampler's constants for a run of pixels first: this loop has no branch
             // and vectorises, and keeps the square root and division off the path of the
-            // sampler's accept/reject branches (twice as fast as working them out inline).
+            // sampler's accept/reject branches (which halved the time of this loop).
             for (poisson, value) in shot_noise.iter_mut().zip(chunk.iter()) {
                 // `max` also sends NaN to 0.
                 *poisson = Poisson::new((f64::from(*value) * electrons_per_linear).max(0.0));
@@ -84,15 +84,17 @@ const CHUNK: usize = 64;
 
 /// `x.round()` (half away from zero) without the libm call that x86-64's baseline
 /// instruction set needs for it.
+#[inline(always)]
 fn round_half_away(x: f64) -> f64 {
-    // From 2⁵² up every f64 is an integer.
-    if x.abs() < 4_503_599_627_370_496.0 {
-        // Truncation towards zero is exact here, and so is the fraction x − t ∈ (−1, 1).
-        let t = x as i64 as f64;
-        let fraction = x - t;
-        t + f64::from(u8::from(fraction >= 0.5)) - f64::from(u8::from(fraction <= -0.5))
+    if x.abs() < ROUNDING_LIMIT {
+        // Nearest with ties to even, then ties that went towards zero moved away from it
+        // (x − nearest is exact here).
+        let nearest = (x + ROUNDING_MAGIC) - ROUNDING_MAGIC;
+        let fraction = x - nearest;
+        nearest + f64::from(u8::from(fraction == 0.5 && x > 0.0))
+            - f64::from(u8::from(fraction == -0.5 && x < 0.0))
     } else {
-        x
+        x.round()
     }
 }
 
@@ -209,8 +211,18 @@ mod tests {
             0.5,
             -0.5,
             1.5,
+            -1.5,
             2.5,
             -2.5,
+            3.5,
+            -3.5,
+            0.7,
+            -0.7,
+            1e6 + 0.5,
+            -1e6 - 0.5,
+            2_251_799_813_685_247.5,
+            -2_251_799_813_685_247.5,
+            2_251_799_813_685_248.5,
             0.499_999_999_999_999_94,
             -0.499_999_999_999_999_94,
             12_345.678,

@@ -10,15 +10,15 @@
 //!   Its cost is one `exp` plus about λ + 1 multiply-adds.
 //! * λ ≥ [`PTRS_MIN_LAMBDA`]: Hörmann's transformed rejection with squeeze, "PTRS"
 //!   (W. Hörmann, "The transformed rejection method for generating Poisson random
-//!   variables", Insurance: Mathematics and Economics 12 (1993) 39–45). Two uniforms
-//!   (U, V) are mapped by the inverse of a simple hat function (a "transformed" uniform,
-//!   k = ⌊(2a/(½−|U|) + b)·U + λ + 0.43⌋) whose constants a, b, α, v_r depend on √λ only.
-//!   A cheap squeeze (½−|U| ≥ 0.07 and V ≤ v_r) accepts about 85–90 % of pairs with no
-//!   transcendental function at all; the rest are accepted or rejected by comparing
-//!   log(V·α/(a/(½−|U|)² + b)) with the log-PMF of k. Acceptance overall is about 90 %,
-//!   so a variate costs about 2.2 uniforms, a square root and a few divisions. The method
-//!   is exact: the hat dominates the PMF for all λ ≥ 10, which is the range the paper
-//!   proves (and tabulates the constants for).
+//!   variables", Insurance: Mathematics and Economics 12 (1993) 39–45). A pair of uniforms
+//!   (U, V) is mapped through the inverse of a simple hat function, a "transformed"
+//!   uniform k = ⌊(2a/(½−|U|) + b)·U + λ + 0.43⌋, whose constants a, b, α and v_r depend
+//!   on √λ only. A cheap squeeze (½−|U| ≥ 0.07 and V ≤ v_r) accepts most pairs with no
+//!   transcendental function; the rest are accepted when log(V·α/(a/(½−|U|)² + b)) is at
+//!   most the log-PMF of k, and rejected otherwise. Hörmann gives the constants for
+//!   λ ≥ 10, where the hat dominates the PMF, so the result is exact. On the synthetic
+//!   images (λ mostly 10³–10⁵ electrons) the squeeze takes about 79 % of pairs, one in five
+//!   goes to the full test, and a variate costs about 1.13 pairs.
 //!
 //! The log-PMF for the rejection test is written as k·ln(1 + δ/k) − δ + (k ln k − k − ln k!)
 //! with δ = λ − k, the last term from Stirling's series (to the k⁻⁷ term, error < 1e-12)
@@ -27,9 +27,9 @@
 
 use rand::Rng;
 
-/// The mean at and above which [`Poisson::sample`] uses PTRS rather than inversion (the smallest λ
-/// for which Hörmann's constants are valid).
-pub(crate) const PTRS_MIN_LAMBDA: f64 = 10.0;
+/// The mean at and above which [`Poisson::sample`] uses PTRS rather than inversion (the
+/// smallest λ for which Hörmann's constants are valid).
+const PTRS_MIN_LAMBDA: f64 = 10.0;
 
 /// The last k that inversion returns. For λ < 10, P(X > 64) < 1e-28, far below the 2⁻⁵³
 /// resolution of the uniform, so stopping here changes nothing but guards against the
@@ -61,13 +61,18 @@ const SMALL_K_CORRECTION: [f64; 10] = [
     -2.026_806_284_055_495_2,
 ];
 
-/// 2⁵²: from here up every f64 is an integer.
-const INTEGRAL_FROM: f64 = 4_503_599_627_370_496.0;
+/// 1.5·2⁵². For |x| < 2⁵¹, (x + M) − M is x rounded to the nearest integer (ties to even),
+/// in two additions rather than a libm call (x86-64's baseline has no rounding instruction)
+/// or a saturating float-to-integer conversion.
+pub(super) const ROUNDING_MAGIC: f64 = 6_755_399_441_055_744.0;
+
+/// 2⁵¹: the magnitude up to which [`ROUNDING_MAGIC`] works.
+pub(super) const ROUNDING_LIMIT: f64 = 2_251_799_813_685_248.0;
 
 /// One draw from Poisson(`lambda`), as an integer-valued f64: [`Poisson::new`] then
 /// [`Poisson::sample`].
 #[cfg(test)]
-pub(crate) fn sample(lambda: f64, rng: &mut impl Rng) -> f64 {
+fn sample(lambda: f64, rng: &mut impl Rng) -> f64 {
     Poisson::new(lambda).sample(rng)
 }
 
@@ -76,7 +81,7 @@ pub(crate) fn sample(lambda: f64, rng: &mut impl Rng) -> f64 {
 /// different means can build a run of them first (the loop vectorises) and keep that
 /// latency off the path of the sampler's accept/reject branches.
 #[derive(Debug, Clone, Copy, Default)]
-pub(crate) struct Poisson {
+pub(super) struct Poisson {
     /// The mean λ.
     lambda: f64,
     /// Hörmann's b = 0.931 + 2.53 √λ: the hat's scale, about 2.5 standard deviations.
@@ -90,7 +95,7 @@ pub(crate) struct Poisson {
 impl Poisson {
     /// The constants for mean `lambda` (any value: those of λ < 10, NaN or ∞ go unused).
     #[inline]
-    pub(crate) fn new(lambda: f64) -> Self {
+    pub(super) fn new(lambda: f64) -> Self {
         let b = 0.931 + 2.53 * lambda.sqrt();
         Self {
             lambda,
@@ -103,7 +108,7 @@ impl Poisson {
     /// One draw, as an integer-valued f64. λ ≤ 0 (or NaN) gives 0 and +∞ gives +∞.
     /// Deterministic: the same `rng` state gives the same value.
     #[inline]
-    pub(crate) fn sample(&self, rng: &mut impl Rng) -> f64 {
+    pub(super) fn sample(&self, rng: &mut impl Rng) -> f64 {
         let lambda = self.lambda;
         if lambda >= PTRS_MIN_LAMBDA {
             if lambda.is_finite() {
@@ -180,13 +185,14 @@ fn inversion(lambda: f64, rng: &mut impl Rng) -> f64 {
     k as f64
 }
 
-/// ⌊y⌋ for y ≥ 0 without a libm call (x86-64's baseline has no rounding instruction).
+/// ⌊y⌋ for y ≥ 0 without a libm call.
+#[inline(always)]
 fn floor_non_negative(y: f64) -> f64 {
-    if y < INTEGRAL_FROM {
-        // Truncation is the floor for y ≥ 0, and exact below 2⁵².
-        y as i64 as f64
+    if y < ROUNDING_LIMIT {
+        let nearest = (y + ROUNDING_MAGIC) - ROUNDING_MAGIC;
+        nearest - f64::from(u8::from(nearest > y))
     } else {
-        y
+        y.floor()
     }
 }
 
@@ -245,7 +251,7 @@ mod tests {
         -lambda + k as f64 * lambda.ln() - ln_fact[k as usize]
     }
 
-    const LAMBDAS: [f64; 9] = [0.1, 1.0, 3.0, 9.9, 10.0, 10.5, 30.0, 1000.0, 1e5];
+    const LAMBDAS: [f64; 10] = [0.1, 1.0, 3.0, 9.9, 10.0, 10.5, 30.0, 1000.0, 1e5, 1e9];
 
     #[test]
     fn mean_and_variance_match_lambda_in_both_regimes() {
@@ -369,7 +375,22 @@ mod tests {
 
     #[test]
     fn floor_without_libm() {
-        for y in [0.0, 0.3, 1.0, 1.999_999_999, 12345.5, 4.5e15, 1e18, 1e300] {
+        for y in [
+            0.0,
+            0.3,
+            0.5,
+            1.0,
+            1.5,
+            1.999_999_999,
+            2.5,
+            12345.5,
+            0.499_999_999_999_999_94,
+            2_251_799_813_685_247.5,
+            2_251_799_813_685_248.5,
+            4.5e15,
+            1e18,
+            1e300,
+        ] {
             assert_eq!(floor_non_negative(y), y.floor(), "{y}");
         }
     }
