@@ -50,6 +50,21 @@ class NumpyEq3:
         full = camera["sensor"]["full_width_px"] * camera["sensor"]["full_height_px"]
         self.bins = full / (self.width * self.height)
 
+    def expose(self, linear: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Shot and read noise on the binned electrons, full well, quantisation of the sum."""
+        rng = self.rng
+        scale = (self.white_dn - self.black_dn) / self.gain
+        electrons = np.maximum(linear * scale, 0.0) * self.bins
+        read = rng.normal(0.0, self.read_e * np.sqrt(self.bins), electrons.shape)
+        mean_e = np.minimum((rng.poisson(electrons) + read) / self.bins, self.full_well)
+        summed_dn = np.clip(
+            np.round((self.black_dn + self.gain * mean_e) * self.bins), 0, self.white_dn * self.bins
+        )
+        exposed: npt.NDArray[np.float64] = (summed_dn / self.bins - self.black_dn) / (
+            self.white_dn - self.black_dn
+        )
+        return exposed
+
     def polygon_mask(self) -> npt.NDArray[np.bool_]:
         rng = self.rng
         count = int(rng.integers(3, 13))
@@ -84,7 +99,7 @@ class NumpyEq3:
         image: FloatImage = (top * (1 - ty) + bottom * ty).astype(np.float32)
         return image
 
-    def sample(self) -> tuple[FloatImage, FloatImage]:
+    def sample(self, sensor_noise: bool) -> tuple[FloatImage, FloatImage]:
         rng = self.rng
         planes = len(self.depths)
         far = rng.random() < 0.3
@@ -102,17 +117,9 @@ class NumpyEq3:
             image[mask] = self.layer(plane)[mask]
             depth[mask] = self.depths[plane]
         image += np.float32(rng.uniform(0.0, 0.02)) * self.reference()
-        # Shot and read noise on the binned electrons, full well, quantisation of the sum.
-        scale = (self.white_dn - self.black_dn) / self.gain
-        electrons = np.maximum(image.astype(np.float64) * scale, 0.0) * self.bins
-        noisy_e = rng.poisson(electrons) + rng.normal(
-            0.0, self.read_e * np.sqrt(self.bins), electrons.shape
-        )
-        mean_e = np.minimum(noisy_e / self.bins, self.full_well)
-        summed_dn = np.clip(
-            np.round((self.black_dn + self.gain * mean_e) * self.bins), 0, self.white_dn * self.bins
-        )
-        linear = (summed_dn / self.bins - self.black_dn) / (self.white_dn - self.black_dn)
+        linear = image.astype(np.float64)
+        if sensor_noise:
+            linear = self.expose(linear)
         linear += rng.normal(0.0, rng.uniform(0.0005, 0.005), linear.shape)
         floor = -self.black_dn / (self.white_dn - self.black_dn)
         return np.clip(linear, floor, 1.0).astype(np.float32), depth
@@ -150,30 +157,37 @@ def main() -> None:
     bank = optics.simulate_bank("coded")
     cores = len(os.sched_getaffinity(0))
     reference = NumpyEq3(bank, seed=0)
-    configs = {
-        "paper + sensor noise": data.synth_config(
-            "paper", sensor_noise=True, gaussian_sigma=[0.0005, 0.005], w_ref=[0.0, 0.02]
-        ),
-        "training default": data.synth_config(),
-    }
-    figures: dict[str, Any] = {"cores": cores, "height_px": 288, "width_px": 384}
-    figures["numpy_img_per_s"] = rate(lambda: (reference.sample(), 1)[1], args.seconds)
-    print(f"NumPy Eq. 3, 1 core: {figures['numpy_img_per_s']:.1f} img/s")
-    numpy_rate = figures["numpy_img_per_s"]
-    for name, config in configs.items():
+    eq3 = data.synth_config("paper", gaussian_sigma=[0.0005, 0.005], w_ref=[0.0, 0.02])
+    # (name, Rust config, whether the NumPy version applies the sensor's noise too)
+    cases = [
+        ("Eq. 3 as in the paper (Gaussian noise)", eq3, False),
+        ("Eq. 3 + shot/read noise and quantisation", {**eq3, "sensor_noise": True}, True),
+        ("training default (all randomisation)", data.synth_config(), True),
+    ]
+    figures: dict[str, Any] = {"cores": cores, "height_px": 288, "width_px": 384, "cases": []}
+    numpy_rates: dict[bool, float] = {}
+    for name, config, sensor_noise in cases:
+        if sensor_noise not in numpy_rates:
+            numpy_rates[sensor_noise] = rate(
+                lambda noise=sensor_noise: (reference.sample(noise), 1)[1], args.seconds
+            )
+        numpy_rate = numpy_rates[sensor_noise]
+        case: dict[str, Any] = {"name": name, "numpy_img_per_s": numpy_rate}
+        print(f"{name}: NumPy, 1 core: {numpy_rate:.1f} img/s")
         generator = data.Generator(bank, config)
         for threads in sorted({1, cores}):
             measured = rate(batches_of(generator, args.batch, threads), args.seconds)
             per_core = measured / threads
-            figures[f"rust[{name}] threads={threads}"] = {
+            case[f"rust_threads_{threads}"] = {
                 "img_per_s": measured,
                 "img_per_s_per_core": per_core,
                 "ratio_per_core_vs_numpy": per_core / numpy_rate,
             }
             print(
-                f"Rust, {name}, {threads} thread(s): {measured:.1f} img/s, {per_core:.1f} "
-                f"per core = {per_core / numpy_rate:.1f}x NumPy per core"
+                f"  Rust, {threads} thread(s): {measured:.1f} img/s, {per_core:.1f} per core "
+                f"= {per_core / numpy_rate:.1f}x NumPy per core"
             )
+        figures["cases"].append(case)
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)

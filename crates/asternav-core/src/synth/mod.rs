@@ -703,14 +703,16 @@ impl Generator {
             record.hot_pixels = count;
         }
         let sigma = record.gaussian_sigma;
+        let floor = self.floor_linear;
         if sigma > 0.0 {
             for value in image.iter_mut() {
                 let n: f32 = StandardNormal.sample(&mut noise);
-                *value += sigma * n;
+                *value = (*value + sigma * n).clamp(floor, 1.0);
             }
-        }
-        for value in image.iter_mut() {
-            *value = value.clamp(self.floor_linear, 1.0);
+        } else {
+            for value in image.iter_mut() {
+                *value = value.clamp(floor, 1.0);
+            }
         }
     }
 
@@ -877,7 +879,8 @@ impl Generator {
             for x in rect.x0..rect.x1 {
                 let p = y * width + x;
                 let a = if use_mask { scratch.mask[p] } else { 1.0 };
-                if a == 0.0 {
+                // Nothing of this layer shows where it is masked out or fully occluded.
+                if a == 0.0 || scratch.trans[p] == 0.0 {
                     continue;
                 }
                 let bx = scratch.col_map[x] as usize;

@@ -886,38 +886,3 @@ fn bad_banks_for_a_config_get_errors() {
             .is_err()
     );
 }
-
-/// Throughput at the default 384×288: the training default, then without sensor noise
-/// (to show its share), on 1 and 2 threads. Run with
-/// `cargo test --release -p asternav-core --lib synth::tests::throughput -- --ignored --nocapture`.
-#[test]
-#[ignore = "timing, not a check"]
-fn throughput() {
-    let quiet = SynthConfig {
-        sensor_noise: false,
-        ..SynthConfig::default()
-    };
-    for (name, config) in [
-        ("default", SynthConfig::default()),
-        ("no sensor noise", quiet),
-    ] {
-        let generator = Generator::new(simulated_bank(), &config).expect("generator");
-        for threads in [1, 2] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("pool");
-            let mut buffers = generator.new_buffers(32);
-            pool.install(|| generator.generate_batch(0, 0, &mut buffers))
-                .expect("warm-up");
-            let batches = 6u64;
-            let start = std::time::Instant::now();
-            for b in 1..=batches {
-                pool.install(|| generator.generate_batch(0, 32 * b, &mut buffers))
-                    .expect("batch");
-            }
-            let rate = (32 * batches) as f64 / start.elapsed().as_secs_f64();
-            println!("{name}, {threads} thread(s): {rate:.1} images/s at 384x288");
-        }
-    }
-}
