@@ -445,7 +445,7 @@ fn file_name(index: usize, z_m: f64) -> String {
     format!("{index:02}_z{z_m:.3}m.png")
 }
 
-fn validate_depths(depths_m: &[f64]) -> std::result::Result<(), String> {
+pub(crate) fn validate_depths(depths_m: &[f64]) -> std::result::Result<(), String> {
     if depths_m.is_empty() {
         return Err("depths_m is empty".into());
     }

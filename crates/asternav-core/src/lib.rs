@@ -6,10 +6,17 @@
 //! - [`bank`] owns the PSF bank (the paper's "calibration set"): simulating it from the
 //!   optics, and saving, loading and validating it on disk.
 //! - [`synth`] owns the synthetic training-data generator (paper Eq. 3 and 4, randomised).
+//! - [`classic`] owns the classical depth path (paper §III): Gaussian and DoG filters,
+//!   DoG segmentation at a threshold depth, and template matching against the PSF bank by
+//!   phase correlation.
+//! - [`depth`] owns [`depth::DepthEstimate`], the per-pixel depth and confidence that
+//!   every perception path produces.
 //!
 //! Python reaches this crate only through the thin `asternav-py` bindings.
 
 pub mod bank;
+pub mod classic;
+pub mod depth;
 pub mod error;
 pub mod image_io;
 pub mod optics;
