@@ -7,6 +7,8 @@
 // PyO3 extracts arguments as owned values, and `map_err` takes error converters by value.
 #![allow(clippy::needless_pass_by_value)]
 
+mod classic;
+
 use std::path::PathBuf;
 
 use asternav_core::Error;
@@ -36,7 +38,7 @@ create_exception!(
     "A PSF bank, an image file or its folder is unreadable or malformed."
 );
 
-fn to_py(err: Error) -> PyErr {
+pub(crate) fn to_py(err: Error) -> PyErr {
     match err {
         Error::InvalidParameter { .. } | Error::InvalidConfig { .. } => {
             ConfigError::new_err(err.to_string())
@@ -47,7 +49,7 @@ fn to_py(err: Error) -> PyErr {
     }
 }
 
-fn parse_json<T: serde::de::DeserializeOwned + Default>(
+pub(crate) fn parse_json<T: serde::de::DeserializeOwned + Default>(
     what: &'static str,
     json: Option<&str>,
 ) -> PyResult<T> {
@@ -219,5 +221,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(load_bank, m)?)?;
     m.add_function(wrap_pyfunction!(import_bank, m)?)?;
     m.add_function(wrap_pyfunction!(save_bank, m)?)?;
+    classic::register(m)?;
     Ok(())
 }

@@ -33,3 +33,42 @@ def save_bank(
     *,
     overwrite: bool = False,
 ) -> str: ...
+
+# The classical path (crates/asternav-py/src/classic.rs).
+def gaussian_blur(
+    image: npt.NDArray[np.float32], sigma_px: float, *, threads: int | None = None
+) -> npt.NDArray[np.float32]: ...
+def dog(
+    image: npt.NDArray[np.float32],
+    sigma_small_px: float,
+    sigma_large_px: float,
+    *,
+    threads: int | None = None,
+) -> npt.NDArray[np.float32]: ...
+def dog_scales(blur_diameter_px: float) -> tuple[float, float]: ...
+def phase_correlate(
+    a: npt.NDArray[np.float32], b: npt.NDArray[np.float32], *, max_shift_px: int | None = None
+) -> tuple[int, int, float]: ...
+
+class Segmenter:
+    def __init__(
+        self,
+        *,
+        z_threshold_m: float,
+        depths_m: list[float],
+        bank_images: npt.NDArray[np.float32],
+        spec_json: str | None = None,
+        method: str = "dog",
+        known_depths_m: tuple[float, float] | None = None,
+        tile_px: int | None = None,
+        max_shift_px: int | None = None,
+        threads: int | None = None,
+    ) -> None: ...
+    def segment(
+        self, image: npt.NDArray[np.float32], *, threads: int | None = None
+    ) -> tuple[
+        npt.NDArray[np.bool_],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32] | None,
+    ]: ...
