@@ -293,17 +293,27 @@ impl DogDetector {
 
     /// The per-pixel score of a checked frame into `out`.
     pub(crate) fn score_unchecked(&self, src: &[f32], out: &mut [f32], ws: &mut Workspace) {
+        self.light_unchecked(src, ws);
+        self.score_in_light(src, out, ws);
+    }
+
+    /// box(I), the score's denominator before the dark level, into `ws.light`.
+    pub(crate) fn light_unchecked(&self, src: &[f32], ws: &mut Workspace) {
+        let light = resize(&mut ws.light, self.size);
+        box_mean_unchecked(self.window_radius_px, src, self.size, light, &mut ws.filter);
+    }
+
+    /// The score, given box(I) of the same frame (and window) in `ws.light`.
+    fn score_in_light(&self, src: &[f32], out: &mut [f32], ws: &mut Workspace) {
         let dim = self.size;
         let positive = resize(&mut ws.dog, dim);
         filter_unchecked(self.dog.separable(), src, dim, positive, &mut ws.filter);
         for d in positive.iter_mut() {
             *d = d.max(0.0);
         }
-        let light = resize(&mut ws.light, dim);
-        box_mean_unchecked(self.window_radius_px, src, dim, light, &mut ws.filter);
         box_mean_unchecked(self.window_radius_px, positive, dim, out, &mut ws.filter);
         let dark = self.dark_level;
-        for (o, &l) in out.iter_mut().zip(light.iter()) {
+        for (o, &l) in out.iter_mut().zip(ws.light.iter()) {
             *o /= l.max(0.0) + dark;
         }
     }
@@ -406,8 +416,11 @@ impl MultiScaleDog {
         best.clear();
         best.resize(dim.0 * dim.1, f32::INFINITY);
         confidence.fill(f32::INFINITY);
+        // Every detector has the same window (it depends on the dot pitch alone), so the
+        // light under it is computed once for all planes.
+        self.detectors[0].light_unchecked(src, ws);
         for (detector, &z) in self.detectors.iter().zip(&self.depths_m) {
-            detector.score_unchecked(src, &mut score, ws);
+            detector.score_in_light(src, &mut score, ws);
             let log_t = detector.threshold.ln();
             for (((&s, b), second), d_out) in score
                 .iter()

@@ -97,6 +97,7 @@ impl Fft2 {
     /// The spectrum of the mean-free patch at (`row`, `col`) of a row-major image
     /// `width_px` wide, into `out` (transposed order). rustfft transforms contiguous runs,
     /// so the rows are transformed, transposed, and transformed again.
+    #[inline(always)]
     pub(crate) fn spectrum_of(
         &mut self,
         src: &[f32],
@@ -128,19 +129,34 @@ impl Fft2 {
         }
     }
 
-    /// Inverse transform of a spectrum in transposed order (`spectrum` is overwritten)
-    /// into `out` in row-major order. Unnormalised.
-    pub(crate) fn inverse(&mut self, spectrum: &mut [Complex32], out: &mut [Complex32]) {
+    /// The inverse transform of a spectrum in transposed order (`spectrum` is
+    /// overwritten), unnormalised, at the rows of shifts −`max_dy` ..= `max_dy` only: `out`
+    /// holds those 2·max_dy + 1 rows in that order. A template match looks a few pixels
+    /// around zero shift, so the row transforms of every other row would be wasted.
+    #[inline(always)]
+    pub(crate) fn inverse_near_origin(
+        &mut self,
+        spectrum: &mut [Complex32],
+        max_dy: usize,
+        out: &mut [Complex32],
+    ) {
         let (h, w) = (self.height, self.width);
         self.columns_inverse
             .process_with_scratch(spectrum, &mut self.scratch);
-        transpose(spectrum, out, (w, h));
+        let rows = 2 * max_dy + 1;
+        for (row, line) in out[..rows * w].chunks_exact_mut(w).enumerate() {
+            let y = (row as isize - max_dy as isize).rem_euclid(h as isize) as usize;
+            for (kx, o) in line.iter_mut().enumerate() {
+                *o = spectrum[kx * h + y];
+            }
+        }
         self.rows_inverse
-            .process_with_scratch(out, &mut self.scratch);
+            .process_with_scratch(&mut out[..rows * w], &mut self.scratch);
     }
 }
 
 /// `out` (cols × rows) = `data` (rows × cols) transposed.
+#[inline(always)]
 fn transpose(data: &[Complex32], out: &mut [Complex32], (rows, cols): (usize, usize)) {
     for (y, line) in data.chunks_exact(cols).enumerate() {
         for (x, &v) in line.iter().enumerate() {
@@ -164,6 +180,7 @@ pub(crate) enum Part {
 /// `part`. Returns the sum of the weights |C| / (|C| + λ), 0 when either is empty.
 /// |C| = |A|·|B| comes from the magnitudes kept with each spectrum, so no square root is
 /// taken per pair.
+#[inline(always)]
 pub(crate) fn accumulate_cross_power(
     a: &Spectrum,
     b: &Spectrum,
@@ -198,20 +215,20 @@ pub(crate) fn accumulate_cross_power(
     weight
 }
 
-/// The highest of `values` over a `height × width` correlation surface (shift (0, 0) at
-/// index 0, wrapping), within `max_shift` rows and columns each way.
+/// The highest of `values` over the shifts within `max_shift` rows and columns of zero,
+/// from the rows [`Fft2::inverse_near_origin`] leaves (`width` wide, shift −max_dy first).
+#[inline(always)]
 pub(crate) fn peak_within(
-    (h, w): (usize, usize),
+    width: usize,
     max_shift: (usize, usize),
     values: impl Fn(usize) -> f32,
 ) -> ((isize, isize), f32) {
     let mut best = ((0, 0), f32::NEG_INFINITY);
     let (my, mx) = (max_shift.0 as isize, max_shift.1 as isize);
     for dy in -my..=my {
-        let y = dy.rem_euclid(h as isize) as usize;
+        let row = (dy + my) as usize * width;
         for dx in -mx..=mx {
-            let x = dx.rem_euclid(w as isize) as usize;
-            let v = values(y * w + x);
+            let v = values(row + dx.rem_euclid(width as isize) as usize);
             if v > best.1 {
                 best = ((dy, dx), v);
             }
@@ -304,9 +321,10 @@ impl PhaseCorrelator {
                 score: 0.0,
             });
         }
-        self.fft.inverse(&mut self.surface, &mut self.result);
+        self.fft
+            .inverse_near_origin(&mut self.surface, max_shift.0, &mut self.result);
         let result = &self.result;
-        let (shift_px, peak) = peak_within(size, max_shift, |i| result[i].re);
+        let (shift_px, peak) = peak_within(w, max_shift, |i| result[i].re);
         Ok(Peak {
             shift_px,
             score: peak / weight,

@@ -164,23 +164,25 @@ impl TemplateMatcher {
         }
         ws.tiles.resize(self.origins.len(), TileMatch::default());
         let per_thread = self.origins.len().div_ceil(threads);
-        let width = self.size.1;
+        let arch = pulp::Arch::new();
         ws.tiles
             .par_chunks_mut(per_thread)
             .zip(self.origins.par_chunks(per_thread))
             .zip(self.templates.par_chunks(per_thread * planes))
             .zip(ws.correlators.par_iter_mut())
             .for_each(|(((tiles, origins), templates), correlator)| {
-                for ((out, &origin), spectra) in tiles
-                    .iter_mut()
-                    .zip(origins)
-                    .zip(templates.chunks_exact(planes))
-                {
-                    *out = self.match_tile(src, width, origin, spectra, correlator);
-                }
+                arch.dispatch(TileRun {
+                    matcher: self,
+                    src,
+                    tiles,
+                    origins,
+                    templates,
+                    correlator,
+                });
             });
     }
 
+    #[inline(always)]
     fn match_tile(
         &self,
         src: &[f32],
@@ -190,7 +192,6 @@ impl TemplateMatcher {
         correlator: &mut PhaseCorrelator,
     ) -> TileMatch {
         let tile = self.params.tile_px;
-        let size = (tile, tile);
         let max_shift = (self.params.max_shift_px, self.params.max_shift_px);
         let PhaseCorrelator {
             fft,
@@ -213,11 +214,11 @@ impl TemplateMatcher {
             {
                 *weight = accumulate_cross_power(spectrum, template, part, surface);
             }
-            fft.inverse(surface, result);
-            let (_, peak) = peak_within(size, max_shift, |i| result[i].re);
+            fft.inverse_near_origin(surface, max_shift.0, result);
+            let (_, peak) = peak_within(tile, max_shift, |i| result[i].re);
             scores.push(normalised(peak, weights[0]));
             if pair.len() == 2 {
-                let (_, peak) = peak_within(size, max_shift, |i| result[i].im);
+                let (_, peak) = peak_within(tile, max_shift, |i| result[i].im);
                 scores.push(normalised(peak, weights[1]));
             }
         }
@@ -267,6 +268,38 @@ impl TemplateMatcher {
     ) -> Result<()> {
         self.match_tiles(image, ws)?;
         self.paint(ws, depth_m, confidence)
+    }
+}
+
+/// A run of tiles on one thread, as a [`pulp::WithSimd`] operation, so that the
+/// cross-power spectra, transposes and peak searches are compiled for the CPU's widest
+/// vectors (the FFTs themselves dispatch inside rustfft).
+struct TileRun<'a> {
+    matcher: &'a TemplateMatcher,
+    src: &'a [f32],
+    tiles: &'a mut [TileMatch],
+    origins: &'a [(usize, usize)],
+    templates: &'a [Spectrum],
+    correlator: &'a mut PhaseCorrelator,
+}
+
+impl pulp::WithSimd for TileRun<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let planes = self.matcher.depths_m.len();
+        let width = self.matcher.size.1;
+        for ((out, &origin), spectra) in self
+            .tiles
+            .iter_mut()
+            .zip(self.origins)
+            .zip(self.templates.chunks_exact(planes))
+        {
+            *out = self
+                .matcher
+                .match_tile(self.src, width, origin, spectra, self.correlator);
+        }
     }
 }
 
