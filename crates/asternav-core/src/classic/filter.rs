@@ -5,7 +5,7 @@
 //! The passes are fused: each output row is filtered vertically into a padded row buffer
 //! and then horizontally out of it, so there is no intermediate image and each rayon
 //! thread takes a band of rows. The Gaussian passes run in register blocks over
-//! contiguous rows, compiled per instruction set through `pulp` (AVX2 + FMA on x86-64,
+//! contiguous rows, compiled per instruction set through `pulp` (AVX-512 or AVX2 + FMA on x86-64,
 //! NEON on aarch64), which keeps this crate free of `unsafe`. The per-thread row buffers
 //! live in a [`FilterScratch`] that callers keep, so repeated calls do not allocate.
 
@@ -162,8 +162,8 @@ fn band_rows(height: usize) -> usize {
     height.div_ceil(rayon::current_num_threads().clamp(1, height))
 }
 
-/// Pixels per register block of the inner loops: 64 `f32` are eight AVX (or sixteen
-/// NEON) registers, enough independent accumulators to hide the latency of fused
+/// Pixels per register block of the inner loops: 64 `f32` are eight AVX2 (four AVX-512,
+/// sixteen NEON) registers, enough independent accumulators to hide the latency of fused
 /// multiply-adds; a block accumulates every tap in registers and is stored once. Rows
 /// that are not a multiple go on in blocks of [`SMALL_BLOCK`], then pixel by pixel.
 const BLOCK: usize = 64;
@@ -237,9 +237,10 @@ pub(crate) struct BandScratch {
 }
 
 /// One band of rows, as a [`pulp::WithSimd`] operation: `Arch::dispatch` compiles it once
-/// per instruction set (AVX2 + FMA, NEON, baseline) and runs the best the CPU has. The
-/// loops stay plain Rust that the compiler vectorises; the dispatch only widens the
-/// registers and turns `mul_add` into one instruction.
+/// per instruction set (AVX-512, AVX2 + FMA, NEON, baseline) and runs the best the CPU
+/// has. The loops stay plain Rust that the compiler vectorises; the dispatch only widens
+/// the registers and turns `mul_add` into one instruction (on a CPU without FMA, the
+/// baseline build calls the C library's `fmaf` instead, which is slow but exact).
 struct Band<'a> {
     filter: Separable<'a>,
     src: &'a [f32],
