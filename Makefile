@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 OUT ?= out
 APERTURES := coded open pinhole
 
-.PHONY: help install run banks test test-rust test-python lint
+.PHONY: help install run banks test test-rust test-python lint bench
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -39,3 +39,6 @@ test-rust: ## Rust unit and integration tests of the core
 
 test-python: ## pytest through the bindings
 	$(BIN)/python -m pytest
+
+bench: install ## time the classical path against OpenCV, single-threaded
+	$(BIN)/python py/bench/bench_classic.py
