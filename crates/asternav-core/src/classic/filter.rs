@@ -135,14 +135,16 @@ pub(crate) fn check_fits(
     radius: usize,
     (height, width): (usize, usize),
 ) -> Result<()> {
-    let span = 2 * radius + 1;
-    if span > height.min(width) {
-        return Err(Error::invalid(
+    match radius.checked_mul(2).and_then(|d| d.checked_add(1)) {
+        Some(span) if span <= height.min(width) => Ok(()),
+        span => Err(Error::invalid(
             name,
-            format!("the kernel spans {span} px, more than the {width}x{height} image"),
-        ));
+            format!(
+                "the kernel spans {} px, more than the {width}x{height} image",
+                span.map_or_else(|| "too many".to_string(), |s| s.to_string())
+            ),
+        )),
     }
-    Ok(())
 }
 
 /// Reflect-101 index for `i` in `[-(n − 1), 2(n − 1)]`.
@@ -717,6 +719,13 @@ mod tests {
                 );
             }
         }
+        let image = test_image(9, 9);
+        let mut out = Array2::zeros((9, 9));
+        let mut scratch = FilterScratch::default();
+        let err = box_mean_into(usize::MAX, image.view(), out.view_mut(), &mut scratch)
+            .expect_err("overflowing radius");
+        assert!(err.to_string().contains("too many"), "{err}");
+        assert!(box_mean_into(5, image.view(), out.view_mut(), &mut scratch).is_err());
     }
 
     #[test]

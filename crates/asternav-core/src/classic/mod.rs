@@ -339,23 +339,26 @@ impl Segmenter {
         out: &mut SegmentOutput,
     ) -> Result<()> {
         dog::check_size(image.dim(), self.size)?;
-        if out.foreground.dim() != self.size {
+        let sizes = [
+            Some(out.foreground.dim()),
+            Some(out.estimate.depth_m.dim()),
+            Some(out.estimate.confidence.dim()),
+            out.score.as_ref().map(Array2::dim),
+        ];
+        let dog = matches!(self.engine, Engine::Dog(_));
+        if sizes.iter().flatten().any(|&dim| dim != self.size) || out.score.is_some() != dog {
             return Err(Error::invalid(
                 "out",
-                "output buffers do not have the frame's size (use Segmenter::new_output)",
+                "output buffers do not fit this segmenter (make them with new_output)",
             ));
         }
         let src = filter::image_slice("image", &image)?;
         let estimate = &mut out.estimate;
         match &self.engine {
             Engine::Dog(detector) => {
-                let score = out
-                    .score
-                    .as_mut()
-                    .filter(|s| s.dim() == self.size)
-                    .ok_or_else(|| {
-                        Error::invalid("out", "a DoG segmentation needs the score buffer")
-                    })?;
+                let score = out.score.as_mut().ok_or_else(|| {
+                    Error::invalid("out", "a DoG segmentation needs the score buffer")
+                })?;
                 let score_pixels = score
                     .as_slice_mut()
                     .ok_or_else(|| Error::invalid("out", "the score buffer must be row-major"))?;

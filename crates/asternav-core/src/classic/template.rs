@@ -93,7 +93,7 @@ impl TemplateMatcher {
                 ),
             ));
         }
-        if 2 * params.max_shift_px >= tile {
+        if params.max_shift_px >= tile.div_ceil(2) {
             return Err(Error::invalid(
                 "max_shift_px",
                 format!(

@@ -304,6 +304,32 @@ fn bad_configurations_and_frames_are_errors() {
             .segment_into(empty.view(), &mut ws, &mut out)
             .is_err()
     );
+    // Output buffers that do not fit are errors, not panics.
+    let frame = two_walls(0, 4, 1.0, 0.0, 1);
+    let mut wrong = segmenter.new_output();
+    wrong.estimate.confidence = Array2::zeros((10, 10));
+    let err = segmenter
+        .segment_into(frame.view(), &mut ws, &mut wrong)
+        .expect_err("mismatched buffers");
+    assert!(err.to_string().contains("new_output"), "{err}");
+    let mut missing_score = segmenter.new_output();
+    missing_score.score = None;
+    assert!(
+        segmenter
+            .segment_into(frame.view(), &mut ws, &mut missing_score)
+            .is_err()
+    );
+    // A shift search as wide as the tile, and absurd sizes, are errors too.
+    let wide_shift = TemplateParams {
+        tile_px: 32,
+        max_shift_px: 16,
+    };
+    assert!(TemplateMatcher::new(&bank, &wide_shift).is_err());
+    let huge_shift = TemplateParams {
+        tile_px: 32,
+        max_shift_px: usize::MAX,
+    };
+    assert!(TemplateMatcher::new(&bank, &huge_shift).is_err());
 }
 
 #[test]
