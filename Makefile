@@ -32,8 +32,9 @@ dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
 	$(BIN)/asternav generate --bank $(OUT)/banks/coded --count 1000 --out $(OUT)/data/synth-1k
 
-bench: install ## benchmarks: the generator against NumPy Eq. 3
+bench: install ## benchmarks: the generator against NumPy Eq. 3, the classical path against OpenCV
 	$(BIN)/python py/bench/synth_vs_numpy.py --json $(OUT)/bench/synth.json
+	$(BIN)/python py/bench/bench_classic.py
 
 test: install lint test-rust test-python ## install, then run every check and test
 
@@ -49,3 +50,4 @@ test-rust: ## Rust unit and integration tests of the core
 
 test-python: ## pytest through the bindings
 	$(BIN)/python -m pytest
+

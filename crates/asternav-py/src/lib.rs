@@ -7,6 +7,7 @@
 // PyO3 extracts arguments as owned values, and `map_err` takes error converters by value.
 #![allow(clippy::needless_pass_by_value)]
 
+mod classic;
 mod synth;
 
 use std::path::PathBuf;
@@ -73,6 +74,27 @@ pub(crate) fn parse_manifest(json: &str) -> PyResult<BankManifest> {
             reason: e.to_string(),
         })
     })
+}
+
+/// Runs `work` on a rayon pool of `threads` threads (`None`: `RAYON_NUM_THREADS`, else every
+/// core) built for this call. A pool per call costs a thread start, tens of microseconds,
+/// and no worker thread outlives the call, so a process forked afterwards (a PyTorch
+/// DataLoader worker) never inherits a pool whose threads are gone.
+pub(crate) fn run_in_pool<T: Send>(
+    threads: Option<usize>,
+    work: impl FnOnce() -> asternav_core::Result<T> + Send,
+) -> asternav_core::Result<T> {
+    if threads == Some(0) {
+        return Err(Error::invalid(
+            "threads",
+            "must be >= 1 (or None for RAYON_NUM_THREADS, else every core)",
+        ));
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Error::invalid("threads", format!("cannot start the pool: {e}")))?;
+    pool.install(work)
 }
 
 pub(crate) fn to_json(value: &impl serde::Serialize) -> PyResult<String> {
@@ -225,6 +247,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(load_bank, m)?)?;
     m.add_function(wrap_pyfunction!(import_bank, m)?)?;
     m.add_function(wrap_pyfunction!(save_bank, m)?)?;
+    classic::register(m)?;
     synth::register(m)?;
     Ok(())
 }

@@ -1,8 +1,7 @@
 //! Bindings of `asternav-core::synth`: a prepared generator whose batches land in NumPy.
 //!
-//! Work runs on a rayon pool built for the call and dropped after it, so no worker thread
-//! outlives a call: a process that forks (a PyTorch DataLoader worker) never inherits a
-//! pool whose threads it does not have. The per-thread working memory is kept between
+//! Work runs on a rayon pool built for the call (see `run_in_pool`), which keeps forked
+//! DataLoader workers safe. The per-thread working memory is kept between
 //! calls behind a mutex that is only ever *tried*: a concurrent caller, or a child forked
 //! while the parent held it, gets fresh memory instead of waiting.
 
@@ -15,7 +14,7 @@ use ndarray::Array4;
 use numpy::{IntoPyArray, PyArray4, PyReadwriteArray4};
 use pyo3::prelude::*;
 
-use crate::{ConfigError, parse_manifest, to_json, to_py};
+use crate::{ConfigError, parse_manifest, run_in_pool, to_json, to_py};
 
 /// Memory reused from call to call.
 #[derive(Default)]
@@ -37,16 +36,6 @@ type Batch<'py> = (
     Bound<'py, PyArray4<bool>>,
     Option<String>,
 );
-
-/// Runs `work` on a pool of `threads` threads (0 or `None`: `RAYON_NUM_THREADS`, else one
-/// per core) that lives only for this call.
-pub fn on_call_pool<T: Send>(threads: Option<usize>, work: impl FnOnce() -> T + Send) -> Result<T> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.unwrap_or(0))
-        .build()
-        .map_err(|e| Error::invalid("threads", format!("cannot start worker threads: {e}")))?;
-    Ok(pool.install(work))
-}
 
 /// Which samples a call generates.
 #[derive(Clone, Copy)]
@@ -87,14 +76,14 @@ impl PyGenerator {
             .records
             .resize_with(selection.count(), SampleRecord::default);
         let Workspace { scratch, records } = workspace;
-        on_call_pool(threads, || match selection {
+        run_in_pool(threads, || match selection {
             Selection::Indices(indices) => self
                 .generator
                 .generate_indices_into(seed, indices, image, depth, valid, records, scratch),
             Selection::Range { start, .. } => self
                 .generator
                 .generate_into(seed, start, image, depth, valid, records, scratch),
-        })??;
+        })?;
         with_records
             .then(|| {
                 serde_json::to_string(&records)
@@ -111,7 +100,6 @@ impl PyGenerator {
         threads: Option<usize>,
         with_records: bool,
     ) -> PyResult<Batch<'py>> {
-        let threads = check_threads(threads)?;
         let (height, width) = self.generator.size_px();
         let shape = (selection.count(), 1, height, width);
         let mut image = Array4::<f32>::zeros(shape);
@@ -143,15 +131,6 @@ impl PyGenerator {
             valid.into_pyarray(py),
             records,
         ))
-    }
-}
-
-fn check_threads(threads: Option<usize>) -> PyResult<Option<usize>> {
-    match threads {
-        Some(0) => Err(ConfigError::new_err(
-            "invalid threads: must be >= 1 (or None for RAYON_NUM_THREADS / all cores)",
-        )),
-        other => Ok(other),
     }
 }
 
@@ -249,7 +228,6 @@ impl PyGenerator {
         threads: Option<usize>,
         records: bool,
     ) -> PyResult<Option<String>> {
-        let threads = check_threads(threads)?;
         let (height, width) = self.generator.size_px();
         let count = image.as_array().dim().0;
         for (name, dim) in [
