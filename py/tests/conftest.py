@@ -42,3 +42,15 @@ def saved_bank(tmp_path: Path, small_bank: optics.Bank) -> Path:
     path = tmp_path / "bank"
     small_bank.save(path)
     return path
+
+
+@pytest.fixture(scope="session")
+def other_bank(tmp_path_factory: pytest.TempPathFactory, small_bank: optics.Bank) -> optics.Bank:
+    """A bank with other content (half the light) than ``small_bank``, saved and reloaded
+    so that its content hash is its own; cheaper than simulating a second aperture."""
+    path = tmp_path_factory.mktemp("other") / "bank"
+    dimmer = optics.Bank(
+        depths_m=small_bank.depths_m, images=small_bank.images * 0.5, manifest=small_bank.manifest
+    )
+    dimmer.save(path)
+    return optics.load_bank(path)

@@ -93,16 +93,7 @@ def _part(text: str) -> tuple[int, int]:
 def _synth_config(args: argparse.Namespace) -> dict[str, Any]:
     from asternav import data
 
-    overrides: dict[str, Any] = {}
-    if args.config is not None:
-        try:
-            text = args.config.read_text()
-            loaded = tomllib.loads(text) if args.config.suffix == ".toml" else json.loads(text)
-        except (OSError, ValueError) as err:
-            raise optics.ConfigError(f"{args.config}: unreadable synth config: {err}") from err
-        if not isinstance(loaded, dict):
-            raise optics.ConfigError(f"{args.config}: a synth config must be a table/object")
-        overrides = loaded
+    overrides = {} if args.config is None else _synth_config_overrides(args.config)
     return data.synth_config(args.preset, **overrides)
 
 
@@ -149,6 +140,94 @@ def _generate(args: argparse.Namespace) -> int:
         )
         print(f"wrote preview {args.preview}")
     return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from asternav import train
+
+    if args.resume is not None and args.out is not None and args.resume != args.out:
+        raise optics.ConfigError("give either --resume RUN_DIR or --out RUN_DIR, not both")
+    if args.resume is not None:
+        config_path = args.config if args.config is not None else args.resume / "config.toml"
+        run_dir = args.resume
+    else:
+        if args.config is None:
+            raise optics.ConfigError("a new run needs --config FILE (see configs/)")
+        config_path = args.config
+        run_dir = args.out if args.out is not None else Path("runs") / args.config.stem
+    config = train.load_config(config_path, args.set)
+    summary = train.train(config, run_dir, resume=args.resume is not None)
+    best = summary["best_val_l1_pct"]
+    print(
+        f"{run_dir}: step {summary['step']} of {summary['total_steps']} ({summary['stopped']}); "
+        + (f"best validation % l1 {best:.2f} at step {summary['best_step']}" if best else "")
+    )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from asternav import export
+
+    result = export.export(
+        args.checkpoint,
+        args.out,
+        height=args.height,
+        width=args.width,
+        bank_path=args.bank,
+        focus_distance_m=args.focus_distance_m,
+        references=args.references,
+    )
+    parity = ", ".join(f"{k} {v:.2g}" for k, v in result.parity.items())
+    print(
+        f"wrote {result.model}, {result.model_b1.name}, {result.sidecar.name}, "
+        f"{result.references.name}/ ({result.metadata['input_width']}x"
+        f"{result.metadata['input_height']} px); ONNX Runtime vs torch: {parity}"
+    )
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from asternav import evaluate
+
+    overrides = {} if args.synth_config is None else _synth_config_overrides(args.synth_config)
+    bank = optics.load_bank(args.bank)
+    result = evaluate.evaluate_model(
+        args.model,
+        bank,
+        seed=args.seed,
+        count=args.count,
+        synth_overrides=overrides,
+        allow_other_bank=args.any_bank,
+        batch_size=args.batch_size,
+        benchtop_frames=args.benchtop_frames,
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    metrics = result.metrics
+    if args.json is not None:
+        evaluate.write_json(metrics, args.json)
+    if args.report is not None:
+        evaluate.write_report(result, args.report)
+    bench = metrics.get("benchtop")
+    print(
+        f"{args.model}: l1 {metrics['l1_m']:.4f} m, % l1 {metrics['l1_pct']:.2f} on "
+        f"{metrics['count']} frames of seed {metrics['seed']}"
+        + (f"; benchtop mean % l1 {bench['mean_l1_pct']:.2f}" if bench else "")
+        + (f"; wrote {args.json}" if args.json is not None else "")
+        + (f" and {args.report}/" if args.report is not None else "")
+    )
+    return 0
+
+
+def _synth_config_overrides(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+        loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (OSError, ValueError) as err:
+        raise optics.ConfigError(f"{path}: unreadable synth config: {err}") from err
+    if not isinstance(loaded, dict):
+        raise optics.ConfigError(f"{path}: a synth config must be a table/object")
+    return loaded
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -231,6 +310,86 @@ def build_parser() -> argparse.ArgumentParser:
     )
     generate.add_argument("--quiet", action="store_true", help="no progress bar")
     generate.set_defaults(run=_generate)
+
+    trainer = commands.add_parser(
+        "train", help="train AsterNet (needs the train extra: pip install asternav[train])"
+    )
+    trainer.add_argument(
+        "--config", type=Path, default=None, help="training config TOML (see configs/)"
+    )
+    trainer.add_argument(
+        "--out", type=Path, default=None, help="run folder to create (default runs/CONFIG_NAME)"
+    )
+    trainer.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        help="continue the run in this folder exactly where its last checkpoint left it",
+    )
+    trainer.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set data.seed=1 --set optim.lr=5e-4 (repeatable)",
+    )
+    trainer.set_defaults(run=_train)
+
+    exporter = commands.add_parser(
+        "export", help="export a checkpoint to ONNX (dynamic and batch-1) with parity checks"
+    )
+    exporter.add_argument("--checkpoint", type=Path, required=True, help="RUN/ckpt.pt or best.pt")
+    exporter.add_argument("--out", type=Path, required=True, help="model file M.onnx to write")
+    exporter.add_argument("--height", type=_positive_int, default=None, help="default: bank's")
+    exporter.add_argument("--width", type=_positive_int, default=None, help="default: bank's")
+    exporter.add_argument(
+        "--bank", type=Path, default=None, help="the run's bank folder, if it has moved"
+    )
+    exporter.add_argument(
+        "--focus-distance-m", type=float, default=None, help="for captured banks only"
+    )
+    exporter.add_argument(
+        "--references", type=_positive_int, default=4, help="reference frames (default 4)"
+    )
+    exporter.set_defaults(run=_export)
+
+    evaluator = commands.add_parser(
+        "eval", help="evaluate an ONNX model on held-out synthetic frames (no torch needed)"
+    )
+    evaluator.add_argument("--model", type=Path, required=True, help="M.onnx")
+    evaluator.add_argument("--bank", type=Path, required=True, help="PSF bank folder")
+    evaluator.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=None,
+        help="generator seed (default: the model's test seed, train seed + 2,000,006)",
+    )
+    evaluator.add_argument("--count", type=_positive_int, default=512, help="frames (default 512)")
+    evaluator.add_argument("--json", type=Path, default=None, help="metrics JSON to write")
+    evaluator.add_argument(
+        "--report", type=Path, default=None, help="folder for report.md and PNG plots"
+    )
+    evaluator.add_argument(
+        "--synth-config",
+        type=Path,
+        default=None,
+        help="JSON/TOML SynthConfig overrides on top of the model's training generator config",
+    )
+    evaluator.add_argument(
+        "--benchtop-frames",
+        type=_non_negative_int,
+        default=4,
+        help="frames per (Z_F, Z_B) pair of the benchtop layout (default 4; 0 = skip)",
+    )
+    evaluator.add_argument(
+        "--batch-size", type=_positive_int, default=8, help="frames per inference call"
+    )
+    evaluator.add_argument("--threads", type=_positive_int, default=None, help="ORT threads")
+    evaluator.add_argument(
+        "--any-bank", action="store_true", help="allow a bank other than the model's"
+    )
+    evaluator.add_argument("--quiet", action="store_true", help="no progress bar")
+    evaluator.set_defaults(run=_eval)
     return parser
 
 
