@@ -292,15 +292,17 @@ def test_evaluate_model_checks_bank_and_seed(
 
 EVAL_WITHOUT_TORCH = """
 import json, sys
+import asternav.evaluate, asternav.infer
 from asternav import cli
-code = cli.main(sys.argv[1:])
-assert code == 0, code
+bank, preview = sys.argv[1:3]
+assert cli.main(["generate", "--bank", bank, "--preview", preview, "--preview-count", "2"]) == 0
+assert cli.main(sys.argv[3:]) == 0
 loaded = sorted(m for m in sys.modules if m == "torch" or m.startswith("torch."))
 print(json.dumps(loaded))
 """
 
 
-def test_eval_cli_runs_without_importing_torch(
+def test_generate_and_eval_run_without_importing_torch(
     fake_onnx: Path, saved_bank: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "eval.json"
@@ -309,7 +311,7 @@ def test_eval_cli_runs_without_importing_torch(
     args += ["--count", "3", "--json", str(out), "--report", str(report), "--quiet"]
     args += ["--benchtop-frames", "1"]
     done = subprocess.run(
-        [sys.executable, "-c", EVAL_WITHOUT_TORCH, *args],
+        [sys.executable, "-c", EVAL_WITHOUT_TORCH, str(saved_bank), str(tmp_path / "p.png"), *args],
         capture_output=True,
         text=True,
         timeout=300,

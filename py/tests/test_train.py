@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import csv
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -217,3 +220,28 @@ def test_cli_trains_resumes_and_reports_config_errors(
     assert "asternav: error:" in capsys.readouterr().err
     assert cli.main(["train", "--out", str(tmp_path / "y")]) == 2
     assert "--config" in capsys.readouterr().err
+
+
+def test_torchrun_with_two_cpu_ranks(tmp_path: Path, saved_bank: Path) -> None:
+    if not torch.distributed.is_available():
+        pytest.skip("torch.distributed is not available")
+    run = tmp_path / "ddp"
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+    command += ["--nproc-per-node", "2", "-m", "asternav.cli", "train"]
+    command += ["--config", str(REPO / "configs" / "smoke.toml"), "--out", str(run)]
+    command += ["--set", f"data.bank={saved_bank}", "--set", "run.progress=false"]
+    command += [
+        "--set",
+        "run.max_steps=3",
+        "--set",
+        "run.threads=1",
+        "--set",
+        "run.log_every_steps=1",
+    ]
+    env = dict(os.environ, OMP_NUM_THREADS="1", RAYON_NUM_THREADS="1")
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    checkpoint = train.load_checkpoint(run / "ckpt.pt")
+    assert checkpoint["progress"]["step"] == 3
+    rows = read_metrics(run)
+    assert [r["step"] for r in rows if r["split"] == "train"] == ["1", "2", "3"]

@@ -348,7 +348,8 @@ def _bank_identity(bank: optics.Bank, path: str) -> dict[str, Any]:
     spec = bank.manifest.get("spec") or {}
     lens = spec.get("camera", {}).get("lens", {})
     return {
-        "path": path,
+        # Resolved, so that export finds the bank from any working directory.
+        "path": str(Path(path).resolve()),
         "sha256": bank.sha256,
         "depths_m": [float(z) for z in bank.depths_m],
         "aperture": bank.aperture or "captured",
@@ -677,6 +678,7 @@ def train(
     ranks = _Ranks.from_env()
     device = _device(config.run, ranks)
     amp = _amp_dtype(config.run, device)
+    started_group = False
     if ranks.world > 1:
         if config.optim.batch_size % ranks.world:
             raise ConfigError(
@@ -685,6 +687,7 @@ def train(
             )
         if not torch_dist.is_initialized():
             torch_dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+            started_group = True
         if device.type == "cuda":
             torch.cuda.set_device(device)
     if config.run.threads:
@@ -853,8 +856,9 @@ def train(
                     save()
                 if progress.step >= total_steps:
                     break
-                minutes = (time.monotonic() - started) / 60.0
-                if config.run.max_minutes and minutes >= config.run.max_minutes:
+                if config.run.max_minutes and _out_of_time(
+                    started, config.run.max_minutes, ranks, device
+                ):
                     stop_reason = f"time limit ({config.run.max_minutes:g} min)"
                     break
             if stop_reason != "done":
@@ -881,7 +885,20 @@ def train(
     }
     if ranks.main:
         (run_dir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+    if started_group:
+        # Keep every rank alive until rank 0 has written its last checkpoint.
+        torch_dist.barrier()
+        torch_dist.destroy_process_group()
     return result
+
+
+def _out_of_time(started: float, minutes: float, ranks: _Ranks, device: torch.device) -> bool:
+    """Whether the time limit is reached; rank 0's clock decides for every rank, since
+    ranks that stopped at different steps would wait on each other forever."""
+    late = torch.tensor([float(time.monotonic() - started >= 60.0 * minutes)], device=device)
+    if ranks.world > 1:
+        torch_dist.broadcast(late, src=0)
+    return bool(late.item())
 
 
 def _progress_bar(*, total: int, initial: int, enabled: bool) -> Any:
