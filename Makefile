@@ -7,7 +7,10 @@ BIN := $(VENV)/bin
 OUT ?= out
 APERTURES := coded open pinhole
 
-.PHONY: help install run banks preview dataset bench test test-rust test-python lint
+MODEL_RUN ?= runs/asternet-lite
+MODEL ?= models/asternet-lite.onnx
+
+.PHONY: help install run banks preview dataset bench model test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -32,8 +35,19 @@ dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
 	$(BIN)/asternav generate --bank $(OUT)/banks/coded --count 1000 --out $(OUT)/data/synth-1k
 
-bench: install ## benchmarks: the generator against NumPy Eq. 3
+bench: install ## benchmarks: the generator against NumPy Eq. 3; AsterNet inference in ONNX Runtime
 	$(BIN)/python py/bench/synth_vs_numpy.py --json $(OUT)/bench/synth.json
+	$(BIN)/python py/bench/asternet_inference.py --json $(OUT)/bench/asternet_inference.json
+
+model: install ## train, export and evaluate the lite model from scratch (about an hour on 2 cores)
+	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
+	@if test -f $(MODEL_RUN)/ckpt.pt; then $(BIN)/asternav train --resume $(MODEL_RUN); \
+	else $(BIN)/asternav train --config configs/asternet-lite.toml --out $(MODEL_RUN) \
+		--set data.bank=$(OUT)/banks/coded; fi
+	$(BIN)/asternav export --checkpoint $(MODEL_RUN)/best.pt --out $(MODEL)
+	cp $(MODEL_RUN)/config.toml $(basename $(MODEL)).config.toml
+	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 512 \
+		--json $(basename $(MODEL)).eval.json --report $(basename $(MODEL)).report
 
 test: install lint test-rust test-python ## install, then run every check and test
 
