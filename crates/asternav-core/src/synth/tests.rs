@@ -344,6 +344,8 @@ fn drawn_alpha_depths_and_counts_follow_the_config() {
     let bank = simulated_bank();
     let config = SynthConfig {
         polygon_count: [1, 4],
+        alpha: [0.02, 1.0],
+        alpha_log_uniform: true,
         ..SynthConfig::default()
     };
     let generator = Generator::new(bank.clone(), &config).expect("generator");
