@@ -93,6 +93,12 @@ pub(super) struct Poisson {
 }
 
 impl Poisson {
+    /// The mean λ.
+    #[inline]
+    pub(super) fn mean(&self) -> f64 {
+        self.lambda
+    }
+
     /// The constants for mean `lambda` (any value: those of λ < 10, NaN or ∞ go unused).
     #[inline]
     pub(super) fn new(lambda: f64) -> Self {
