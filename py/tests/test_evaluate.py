@@ -332,3 +332,46 @@ def test_eval_cli_errors(fake_onnx: Path, saved_bank: Path, capsys: Any) -> None
     args = ["eval", "--model", str(fake_onnx), "--bank", str(saved_bank), "--seed", "0"]
     assert cli.main(args) == 2
     assert "asternav: error:" in capsys.readouterr().err
+
+
+def test_classical_template_matching_beats_a_constant_guess(small_bank: optics.Bank) -> None:
+    options: dict[str, Any] = {"seed": 5, "count": 3, "benchtop_frames": 1, "batch_size": 3}
+    matched = evaluate.evaluate_classic("tm", small_bank, **options)
+    m = matched.metrics
+    assert m["model"] == "classic:tm"
+    spacing = float(np.median(np.diff(small_bank.depths_m)))  # planes 0.75, 1.5, 2.5 m
+    assert np.unique(matched.samples["log_variance"]).tolist() == pytest.approx(
+        [2 * math.log(spacing / math.sqrt(12))]
+    )
+    height, width = small_bank.images.shape[1:]
+    config = data.synth_config(
+        width_px=width, height_px=height, random_crop=False, random_flips=False
+    )
+    guess = evaluate.evaluate(
+        constant_predictor(float(np.median(small_bank.depths_m)), 0.4),
+        small_bank,
+        synth_config=config,
+        **options,
+    ).metrics
+    assert m["valid_pixels"] == guess["valid_pixels"]
+    assert m["l1_m"] < guess["l1_m"]
+    assert m["benchtop"]["mean_l1_pct"] < guess["benchtop"]["mean_l1_pct"]
+    with pytest.raises(optics.ConfigError, match="classical method"):
+        evaluate.evaluate_classic("dog", small_bank, seed=5, count=1)
+
+
+def test_eval_cli_takes_a_model_or_a_classical_method(
+    fake_onnx: Path, saved_bank: Path, tmp_path: Path, capsys: Any
+) -> None:
+    from asternav import cli
+
+    both = ["eval", "--model", str(fake_onnx), "--classic", "tm", "--bank", str(saved_bank)]
+    assert cli.main(both) == 2
+    assert "exactly one of --model" in capsys.readouterr().err
+    out = tmp_path / "tm.json"
+    args = ["eval", "--classic", "tm", "--bank", str(saved_bank), "--count", "2"]
+    assert cli.main([*args, "--benchtop-frames", "0", "--json", str(out), "--quiet"]) == 0
+    written = json.loads(out.read_text())
+    assert written["seed"] == evaluate.DEFAULT_TEST_SEED
+    assert math.isfinite(written["l1_m"])
+    assert math.isfinite(written["l1_pct"])

@@ -190,19 +190,24 @@ def _eval(args: argparse.Namespace) -> int:
     from asternav import evaluate
 
     overrides = {} if args.synth_config is None else _synth_config_overrides(args.synth_config)
+    if (args.model is None) == (args.classic is None):
+        raise optics.ConfigError("give exactly one of --model M.onnx and --classic METHOD")
     bank = optics.load_bank(args.bank)
-    result = evaluate.evaluate_model(
-        args.model,
-        bank,
-        seed=args.seed,
-        count=args.count,
-        synth_overrides=overrides,
-        allow_other_bank=args.any_bank,
-        batch_size=args.batch_size,
-        benchtop_frames=args.benchtop_frames,
-        threads=args.threads,
-        progress=not args.quiet,
-    )
+    common: dict[str, Any] = {
+        "count": args.count,
+        "synth_overrides": overrides,
+        "batch_size": args.batch_size,
+        "benchtop_frames": args.benchtop_frames,
+        "threads": args.threads,
+        "progress": not args.quiet,
+    }
+    if args.model is not None:
+        result = evaluate.evaluate_model(
+            args.model, bank, seed=args.seed, allow_other_bank=args.any_bank, **common
+        )
+    else:
+        seed = evaluate.DEFAULT_TEST_SEED if args.seed is None else args.seed
+        result = evaluate.evaluate_classic(args.classic, bank, seed=seed, **common)
     metrics = result.metrics
     if args.json is not None:
         evaluate.write_json(metrics, args.json)
@@ -210,7 +215,7 @@ def _eval(args: argparse.Namespace) -> int:
         evaluate.write_report(result, args.report)
     bench = metrics.get("benchtop")
     print(
-        f"{args.model}: l1 {metrics['l1_m']:.4f} m, % l1 {metrics['l1_pct']:.2f} on "
+        f"{metrics['model']}: l1 {metrics['l1_m']:.4f} m, % l1 {metrics['l1_pct']:.2f} on "
         f"{metrics['count']} frames of seed {metrics['seed']}"
         + (f"; benchtop mean % l1 {bench['mean_l1_pct']:.2f}" if bench else "")
         + (f"; wrote {args.json}" if args.json is not None else "")
@@ -356,7 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator = commands.add_parser(
         "eval", help="evaluate an ONNX model on held-out synthetic frames (no torch needed)"
     )
-    evaluator.add_argument("--model", type=Path, required=True, help="M.onnx")
+    evaluator.add_argument("--model", type=Path, default=None, help="M.onnx")
+    evaluator.add_argument(
+        "--classic",
+        choices=["tm", "multiscale"],
+        default=None,
+        help="evaluate a classical method instead of a model (the paper's Fig. 8 comparison)",
+    )
     evaluator.add_argument("--bank", type=Path, required=True, help="PSF bank folder")
     evaluator.add_argument(
         "--seed",

@@ -47,6 +47,12 @@ __all__ = [
 FAR_DEPTH_M: float = _core.FAR_DEPTH_M
 """Ground-truth depth of pixels with no return ("far"); ``valid`` is false there."""
 
+VALIDATION_SEED_OFFSET = 1_000_003
+"""Validation samples are drawn from generator seed ``data.seed + VALIDATION_SEED_OFFSET``."""
+TEST_SEED_OFFSET = 2 * VALIDATION_SEED_OFFSET
+"""The default held-out test seed of ``asternav eval`` is ``data.seed + TEST_SEED_OFFSET``,
+so training (seed ``data.seed``) never draws it."""
+
 Batch = dict[str, Any]
 """``image``, ``depth``, ``valid`` arrays, and optionally ``records`` (a list of dicts)."""
 Preset = Literal["default", "paper"]

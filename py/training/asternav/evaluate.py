@@ -464,6 +464,80 @@ def evaluate_model(
     return result
 
 
+DEFAULT_TEST_SEED = data.TEST_SEED_OFFSET
+"""Held-out seed of a classical evaluation: the test seed of a model trained with seed 0."""
+
+CLASSIC_METHODS = ("tm", "multiscale")
+"""Classical methods that give depth at every pixel without knowing the scene's depths."""
+
+
+def evaluate_classic(
+    method: str,
+    bank: optics.Bank,
+    *,
+    seed: int,
+    count: int = 512,
+    synth_overrides: Mapping[str, Any] | None = None,
+    batch_size: int = 8,
+    benchtop_frames: int = 4,
+    threads: int | None = None,
+    progress: bool = False,
+) -> EvalResult:
+    """:func:`evaluate` of the classical path (``asternav.classic``) on the same frames and
+    metrics as a model, for the paper's Fig. 8 comparison.
+
+    Template matching compares a tile with the same place in every bank image, so the frames
+    keep the dots where the projector puts them: ``random_crop`` and ``random_flips`` are
+    off unless ``synth_overrides`` says otherwise (evaluate a model on the same frames with
+    those overrides for a like-for-like comparison). The classical methods give no
+    variance, so ``log_variance`` is that of a uniform error over one plane spacing
+    (sigma = spacing / sqrt(12)); the calibration figures mean little here.
+    """
+    from asternav import classic
+
+    if method not in CLASSIC_METHODS:
+        raise optics.ConfigError(
+            f"invalid classical method {method!r}: expected one of {', '.join(CLASSIC_METHODS)}"
+        )
+    depths = np.asarray(bank.depths_m, dtype=np.float64)
+    if len(depths) < 2:
+        raise optics.ConfigError("a classical evaluation needs a bank of at least 2 planes")
+    segmenter = classic.Segmenter(
+        bank,
+        z_threshold_m=float(np.median(depths)),
+        method="tm" if method == "tm" else "multiscale",
+        threads=threads,
+    )
+    spacing = float(np.median(np.diff(depths)))
+    log_variance = np.float32(2.0 * math.log(spacing / math.sqrt(12.0)))
+
+    def predict(image: npt.NDArray[np.float32]) -> tuple[Array, Array]:
+        depth = np.stack([segmenter(frame[0])["depth"][None] for frame in image])
+        return depth.astype(np.float32), np.full_like(depth, log_variance, dtype=np.float32)
+
+    height, width = bank.images.shape[1:]
+    overrides = {"random_crop": False, "random_flips": False, **(synth_overrides or {})}
+    config = data.synth_config("default", **overrides, width_px=width, height_px=height)
+    result = evaluate(
+        predict,
+        bank,
+        seed=seed,
+        count=count,
+        synth_config=config,
+        batch_size=batch_size,
+        benchtop_frames=benchtop_frames,
+        progress=progress,
+    )
+    result.metrics = {
+        "model": f"classic:{method}",
+        "model_name": f"classic-{method}",
+        "bank_sha256": bank.sha256,
+        "synth_config": config,
+        **result.metrics,
+    }
+    return result
+
+
 # ---------------------------------------------------------------------------------------
 # Report
 

@@ -52,6 +52,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from asternav import __version__, configfile, data, optics
+from asternav.data import TEST_SEED_OFFSET, VALIDATION_SEED_OFFSET
 from asternav.loss import DEFAULT_HUBER_DELTA_M, heteroscedastic_loss
 from asternav.model import ModelConfig, build_model
 from asternav.optics import ConfigError
@@ -68,10 +69,6 @@ __all__ = [
     "train",
 ]
 
-VALIDATION_SEED_OFFSET = 1_000_003
-"""Validation samples are drawn from generator seed ``data.seed + VALIDATION_SEED_OFFSET``."""
-TEST_SEED_OFFSET = 2 * VALIDATION_SEED_OFFSET
-"""The default held-out test seed of ``asternav eval`` is ``data.seed + TEST_SEED_OFFSET``."""
 
 CHECKPOINT_FORMAT = "asternav-checkpoint"
 CHECKPOINT_VERSION = 1
