@@ -375,3 +375,28 @@ def test_eval_cli_takes_a_model_or_a_classical_method(
     assert written["seed"] == evaluate.DEFAULT_TEST_SEED
     assert math.isfinite(written["l1_m"])
     assert math.isfinite(written["l1_pct"])
+
+
+def test_compare_tabulates_and_charts_eval_results(tmp_path: Path, capsys: Any) -> None:
+    from asternav import cli
+
+    runs = [
+        {"model_name": "lite", "count": 8, "seed": 3, "l1_m": 0.1234, "l1_pct": 9.876,
+         "benchtop": {"mean_l1_pct": 7.5}},
+        {"model": "classic:tm", "count": 8, "seed": 3, "l1_m": 0.3, "l1_pct": 20.0},
+    ]  # fmt: skip
+    paths = []
+    for i, run in enumerate(runs):
+        paths.append(tmp_path / f"{i}.json")
+        paths[-1].write_text(json.dumps(run))
+    table, plot = tmp_path / "fig8.md", tmp_path / "fig8.png"
+    args = ["compare", *map(str, paths), "--markdown", str(table), "--plot", str(plot)]
+    assert cli.main(args) == 0
+    lines = table.read_text().splitlines()
+    assert lines[2] == "| lite | 8 | 3 | 0.123 | 9.88 | 7.50 |"
+    assert lines[3].startswith("| classic:tm | 8 | 3 | 0.300 | 20.00 |")
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    paths[0].write_text('{"l1_m": 1}')
+    assert cli.main(["compare", str(paths[0])]) == 2
+    assert "not written by asternav eval" in capsys.readouterr().err

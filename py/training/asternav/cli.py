@@ -224,6 +224,27 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from asternav import evaluate
+
+    runs = []
+    for path in args.metrics:
+        try:
+            runs.append(json.loads(path.read_text()))
+        except (OSError, ValueError) as err:
+            raise optics.ConfigError(f"{path}: unreadable metrics JSON: {err}") from err
+        if not {"l1_m", "l1_pct", "count", "seed"} <= set(runs[-1]):
+            raise optics.ConfigError(f"{path}: not written by asternav eval --json")
+    table = evaluate.comparison_markdown(runs)
+    print(table, end="")
+    if args.markdown is not None:
+        args.markdown.write_text(table)
+    if args.plot is not None:
+        evaluate.draw_comparison(runs, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def _synth_config_overrides(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text()
@@ -401,6 +422,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluator.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluator.set_defaults(run=_eval)
+
+    compare = commands.add_parser(
+        "compare", help="table and bar chart of several `asternav eval --json` results"
+    )
+    compare.add_argument("metrics", type=Path, nargs="+", help="metrics JSON files")
+    compare.add_argument("--markdown", type=Path, default=None, help="table to write")
+    compare.add_argument("--plot", type=Path, default=None, help="PNG bar chart to write")
+    compare.set_defaults(run=_compare)
     return parser
 
 

@@ -751,3 +751,41 @@ def write_json(metrics: Mapping[str, Any], path: str | Path) -> None:
     file = Path(path)
     file.parent.mkdir(parents=True, exist_ok=True)
     file.write_text(json.dumps(_json_ready(dict(metrics)), indent=2) + "\n")
+
+
+def comparison_markdown(runs: Sequence[Mapping[str, Any]]) -> str:
+    """One table of several evaluations of the same frames (the paper's Fig. 8 numbers)."""
+    lines = [
+        "| method | frames | seed | l1 (m) | % l1 | benchtop mean % l1 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        bench = run.get("benchtop") or {}
+        lines.append(
+            f"| {run.get('model_name') or run.get('model')} | {run['count']} | {run['seed']} "
+            f"| {_fmt(run['l1_m'])} | {_fmt(run['l1_pct'], 2)} "
+            f"| {_fmt(bench.get('mean_l1_pct', math.nan), 2)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def draw_comparison(runs: Sequence[Mapping[str, Any]], out: str | Path) -> None:
+    """A bar chart of % l1 per method: held-out frames and the benchtop mean (paper Fig. 8)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [str(run.get("model_name") or run.get("model")) for run in runs]
+    held_out = [float(run["l1_pct"]) for run in runs]
+    benchtop = [float((run.get("benchtop") or {}).get("mean_l1_pct", math.nan)) for run in runs]
+    positions = np.arange(len(runs))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(runs), 3.4), layout="constrained")
+    ax.bar(positions - 0.2, held_out, width=0.4, label="held-out frames")
+    ax.bar(positions + 0.2, benchtop, width=0.4, label="benchtop (mean over Z_F, Z_B)")
+    ax.set_xticks(positions, names)
+    ax.set_ylabel("% l1 (l1 / Z)")
+    ax.legend(fontsize=8)
+    ax.set_title("Depth error by method, same frames", fontsize=10)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
