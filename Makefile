@@ -10,7 +10,7 @@ APERTURES := coded open pinhole
 MODEL_RUN ?= runs/asternet-lite
 MODEL ?= models/asternet-lite.onnx
 
-.PHONY: help install run banks preview dataset bench model test test-rust test-python lint
+.PHONY: help install run banks preview dataset bench model fig8 test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -49,6 +49,17 @@ model: install ## train, export and evaluate the lite model from scratch (about 
 	cp $(MODEL_RUN)/config.toml $(basename $(MODEL)).config.toml
 	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 512 \
 		--json $(basename $(MODEL)).eval.json --report $(basename $(MODEL)).report
+
+FIG8 := $(OUT)/fig8
+FIG8_EVAL := --bank $(OUT)/banks/coded --count 128 --synth-config configs/synth-physical.toml --quiet
+
+fig8: install ## the paper's Fig. 8: AsterNet-lite, template matching and multi-scale DoG on the same frames
+	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
+	$(BIN)/asternav eval --model $(MODEL) $(FIG8_EVAL) --json $(FIG8)/asternet-lite.json
+	$(BIN)/asternav eval --classic tm $(FIG8_EVAL) --json $(FIG8)/tm.json
+	$(BIN)/asternav eval --classic multiscale $(FIG8_EVAL) --json $(FIG8)/multiscale.json
+	$(BIN)/asternav compare $(FIG8)/asternet-lite.json $(FIG8)/tm.json $(FIG8)/multiscale.json \
+		--markdown $(FIG8)/fig8.md --plot $(FIG8)/fig8.png
 
 test: install lint test-rust test-python ## install, then run every check and test
 
