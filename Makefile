@@ -53,12 +53,14 @@ model: install ## train, export and evaluate the lite model from scratch (about 
 FIG8 := $(OUT)/fig8
 FIG8_EVAL := --bank $(OUT)/banks/coded --count 128 --synth-config configs/synth-physical.toml --quiet
 
-fig8: install ## the paper's Fig. 8: AsterNet-lite, template matching and multi-scale DoG on the same frames
+fig8: install ## the paper's Fig. 8: AsterNet-lite, template matching and the DoG paths on the same frames
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
 	$(BIN)/asternav eval --model $(MODEL) $(FIG8_EVAL) --json $(FIG8)/asternet-lite.json
 	$(BIN)/asternav eval --classic tm $(FIG8_EVAL) --json $(FIG8)/tm.json
 	$(BIN)/asternav eval --classic multiscale $(FIG8_EVAL) --json $(FIG8)/multiscale.json
+	$(BIN)/asternav eval --classic dog $(FIG8_EVAL) --json $(FIG8)/dog.json
 	$(BIN)/asternav compare $(FIG8)/asternet-lite.json $(FIG8)/tm.json $(FIG8)/multiscale.json \
+		$(FIG8)/dog.json \
 		--markdown $(FIG8)/fig8.md --plot $(FIG8)/fig8.png
 
 test: install lint test-rust test-python ## install, then run every check and test

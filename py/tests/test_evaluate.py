@@ -357,7 +357,12 @@ def test_classical_template_matching_beats_a_constant_guess(small_bank: optics.B
     assert m["l1_m"] < guess["l1_m"]
     assert m["benchtop"]["mean_l1_pct"] < guess["benchtop"]["mean_l1_pct"]
     with pytest.raises(optics.ConfigError, match="classical method"):
-        evaluate.evaluate_classic("dog", small_bank, seed=5, count=1)
+        evaluate.evaluate_classic("sobel", small_bank, seed=5, count=1)
+    # The two-class DoG paints only the benchtop's two known depths.
+    two_class = evaluate.evaluate_classic("dog", small_bank, **options)
+    bench = two_class.benchtop_samples
+    assert set(np.unique(bench["depth"]).tolist()) <= set(bench["pair"].tolist())
+    assert two_class.metrics["benchtop"]["mean_l1_pct"] < guess["benchtop"]["mean_l1_pct"]
 
 
 def test_eval_cli_takes_a_model_or_a_classical_method(

@@ -385,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluator.add_argument("--model", type=Path, default=None, help="M.onnx")
     evaluator.add_argument(
         "--classic",
-        choices=["tm", "multiscale"],
+        choices=["tm", "multiscale", "dog"],
         default=None,
         help="evaluate a classical method instead of a model (the paper's Fig. 8 comparison)",
     )

@@ -296,6 +296,7 @@ def evaluate(
     batch_size: int = 8,
     benchtop_frames: int = 4,
     progress: bool = False,
+    benchtop_predictor: Callable[[float, float], Predict] | None = None,
 ) -> EvalResult:
     """Metrics of ``predict`` on samples ``0 .. count`` of ``seed`` from ``bank`` under
     ``synth_config``, plus the benchtop layout with ``benchtop_frames`` frames per pair
@@ -347,7 +348,12 @@ def evaluate(
         rows = []
         for near, far in pairs:
             batch = bench.batch(near, far, seed=seed, count=benchtop_frames)
-            depth, log_variance = _run(predict, batch["image"])
+            pair_predict = (
+                predict
+                if benchtop_predictor is None
+                else benchtop_predictor(planes[near], planes[far])
+            )
+            depth, log_variance = _run(pair_predict, batch["image"])
             half = batch["image"].shape[-1] // 2
             whole = depth_metrics(
                 depth, log_variance, batch["depth"], batch["valid"], planes_m=planes
@@ -467,8 +473,9 @@ def evaluate_model(
 DEFAULT_TEST_SEED = data.TEST_SEED_OFFSET
 """Held-out seed of a classical evaluation: the test seed of a model trained with seed 0."""
 
-CLASSIC_METHODS = ("tm", "multiscale")
-"""Classical methods that give depth at every pixel without knowing the scene's depths."""
+CLASSIC_METHODS = ("tm", "multiscale", "dog")
+"""Classical methods: template matching and the multi-scale DoG give depth at every pixel;
+the two-class DoG paints known depths on its foreground and background (paper Fig. 8)."""
 
 
 def evaluate_classic(
@@ -502,24 +509,49 @@ def evaluate_classic(
     depths = np.asarray(bank.depths_m, dtype=np.float64)
     if len(depths) < 2:
         raise optics.ConfigError("a classical evaluation needs a bank of at least 2 planes")
-    segmenter = classic.Segmenter(
-        bank,
-        z_threshold_m=float(np.median(depths)),
-        method="tm" if method == "tm" else "multiscale",
-        threads=threads,
-    )
     spacing = float(np.median(np.diff(depths)))
     log_variance = np.float32(2.0 * math.log(spacing / math.sqrt(12.0)))
 
-    def predict(image: npt.NDArray[np.float32]) -> tuple[Array, Array]:
-        depth = np.stack([segmenter(frame[0])["depth"][None] for frame in image])
-        return depth.astype(np.float32), np.full_like(depth, log_variance, dtype=np.float32)
+    def predictor(segmenter: classic.Segmenter) -> Predict:
+        def predict(image: npt.NDArray[np.float32]) -> tuple[Array, Array]:
+            depth = np.stack([segmenter(frame[0])["depth"][None] for frame in image])
+            return depth.astype(np.float32), np.full_like(depth, log_variance, dtype=np.float32)
 
+        return predict
+
+    def two_class(z_near: float, z_far: float) -> Predict:
+        # The DoG tells nearer from farther than a threshold between the two depths.
+        return predictor(
+            classic.Segmenter(
+                bank,
+                z_threshold_m=math.sqrt(z_near * z_far),
+                method="dog",
+                known_depths_m=(z_near, z_far),
+                threads=threads,
+            )
+        )
+
+    middle = float(np.median(depths))
+    if method == "dog":
+        # Without a benchtop's known depths, the best two-class reading of a scene: the
+        # median depth of the planes on each side of the middle one.
+        held_out = two_class(
+            float(np.median(depths[depths < middle])), float(np.median(depths[depths > middle]))
+        )
+    else:
+        held_out = predictor(
+            classic.Segmenter(
+                bank,
+                z_threshold_m=middle,
+                method="tm" if method == "tm" else "multiscale",
+                threads=threads,
+            )
+        )
     height, width = bank.images.shape[1:]
     overrides = {"random_crop": False, "random_flips": False, **(synth_overrides or {})}
     config = data.synth_config("default", **overrides, width_px=width, height_px=height)
     result = evaluate(
-        predict,
+        held_out,
         bank,
         seed=seed,
         count=count,
@@ -527,6 +559,7 @@ def evaluate_classic(
         batch_size=batch_size,
         benchtop_frames=benchtop_frames,
         progress=progress,
+        benchtop_predictor=two_class if method == "dog" else None,
     )
     result.metrics = {
         "model": f"classic:{method}",
