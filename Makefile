@@ -10,7 +10,7 @@ APERTURES := coded open pinhole
 MODEL_RUN ?= runs/asternet-lite
 MODEL ?= models/asternet-lite.onnx
 
-.PHONY: help install run banks preview dataset bench model fig8 test test-rust test-python lint
+.PHONY: help install run banks preview evaluate dataset bench model fig8 test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -20,7 +20,7 @@ install: ## create the virtual environment and build and install asternav (Rust 
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check "maturin>=1.16,<2"
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-build-isolation -e '.[dev,train]'
 
-run: install banks preview ## install, then run the main job on its defaults
+run: install banks preview evaluate ## install, then run the main job on its defaults
 
 banks: ## simulate the default coded, open and pinhole banks and draw their contact sheets
 	@for aperture in $(APERTURES); do \
@@ -30,6 +30,10 @@ banks: ## simulate the default coded, open and pinhole banks and draw their cont
 
 preview: ## a PNG grid of synthetic training samples from the coded bank
 	$(BIN)/asternav generate --bank $(OUT)/banks/coded --preview $(OUT)/synth-preview.png
+
+evaluate: ## evaluate the shipped AsterNet-lite on held-out frames of the coded bank, report in out/eval
+	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 64 --quiet \
+		--json $(OUT)/eval/asternet-lite.json --report $(OUT)/eval
 
 dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out/data/synth-1k
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
