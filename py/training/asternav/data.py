@@ -77,9 +77,7 @@ class Generator:
 
     def __init__(self, bank: Bank, config: Mapping[str, Any] | None = None) -> None:
         config_json = None if config is None else json.dumps(dict(config))
-        manifest = dict(bank.manifest, depths_m=[float(z) for z in bank.depths_m])
-        images = np.ascontiguousarray(bank.images, dtype=np.float32)
-        self._core = _core.Generator(json.dumps(manifest), images, config_json)
+        self._core = _core.Generator(*bank.core_parts(), config_json)
         self.bank_sha256 = bank.sha256
         self.depths_m = [float(z) for z in bank.depths_m]
         self.config: dict[str, Any] = json.loads(self._core.config_json)

@@ -141,11 +141,14 @@ class Bank:
         spec = self.manifest.get("spec")
         return None if spec is None else str(spec["aperture"]["name"])
 
+    def core_parts(self) -> tuple[str, npt.NDArray[np.float32]]:
+        """``(manifest_json, images)`` as ``asternav._core`` takes a bank."""
+        manifest = dict(self.manifest, depths_m=[float(z) for z in self.depths_m])
+        return json.dumps(manifest), np.ascontiguousarray(self.images, dtype=np.float32)
+
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> None:
         """Writes the bank as 16-bit PNGs plus ``bank.json``; all or nothing."""
-        manifest = dict(self.manifest, depths_m=[float(z) for z in self.depths_m])
-        images = np.ascontiguousarray(self.images, dtype=np.float32)
-        _core.save_bank(path, json.dumps(manifest), images, overwrite=overwrite)
+        _core.save_bank(path, *self.core_parts(), overwrite=overwrite)
 
 
 def load_bank(path: str | os.PathLike[str]) -> Bank:

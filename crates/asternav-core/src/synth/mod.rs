@@ -236,11 +236,6 @@ impl BatchBuffers {
     pub fn count(&self) -> usize {
         self.image.dim().0
     }
-
-    /// The arrays, for handing over (e.g. to NumPy without a copy).
-    pub fn into_arrays(self) -> (Array4<f32>, Array4<f32>, Array4<bool>) {
-        (self.image, self.depth, self.valid)
-    }
 }
 
 /// Borrowed output slots of one batch (see [`Generator::generate_into`]).
@@ -927,24 +922,4 @@ fn log_uniform(rng: &mut impl Rng, [lo, hi]: [f64; 2]) -> f64 {
     } else {
         lo
     }
-}
-
-/// Convenience for one-off use: prepares a [`Generator`] for `bank` and `config` and
-/// generates samples `start .. start + count` of `seed` into `out`. Preparing costs a copy
-/// of the bank and, with dropout, its dot labels; keep a [`Generator`] for repeated use.
-pub fn generate_batch(
-    bank: &PsfBank,
-    config: &SynthConfig,
-    seed: u64,
-    start: u64,
-    count: usize,
-    out: &mut BatchBuffers,
-) -> Result<()> {
-    if out.count() != count {
-        return Err(Error::invalid(
-            "count",
-            format!("{count} samples asked for buffers of {}", out.count()),
-        ));
-    }
-    Generator::new(bank.clone(), config)?.generate_batch(seed, start, out)
 }
