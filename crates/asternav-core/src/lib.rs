@@ -12,6 +12,9 @@
 //! - [`depth`] owns [`depth::DepthEstimate`], the per-pixel depth and confidence that
 //!   every perception path produces.
 //!
+//! - [`onboard`] (the `onboard` feature) owns the runtime that flies: camera → ONNX
+//!   inference → planner → MAVLink, with Zenoh telemetry.
+//!
 //! Python reaches this crate only through the thin `asternav-py` bindings.
 
 pub mod bank;
@@ -19,6 +22,8 @@ pub mod classic;
 pub mod depth;
 pub mod error;
 pub mod image_io;
+#[cfg(feature = "onboard")]
+pub mod onboard;
 pub mod optics;
 pub mod synth;
 
