@@ -9,8 +9,12 @@
 //! - [`classic`] owns the classical depth path (paper §III): Gaussian and DoG filters,
 //!   DoG segmentation at a threshold depth, and template matching against the PSF bank by
 //!   phase correlation.
-//! - [`depth`] owns [`depth::DepthEstimate`], the per-pixel depth and confidence that
-//!   every perception path produces.
+//! - [`depth`] owns [`depth::DepthEstimate`] and [`depth::DepthMap`], the per-pixel depth
+//!   with its confidence or uncertainty that the perception paths produce.
+//! - [`frame_format`] owns raw camera frame decoding (V4L2 mono and Bayer formats, packed
+//!   and unpacked) into linear intensity.
+//! - [`planner`] owns the potential-field planner (paper §IV) that turns depth or a
+//!   foreground mask into a body-frame velocity command.
 //!
 //! Python reaches this crate only through the thin `asternav-py` bindings.
 
@@ -18,8 +22,10 @@ pub mod bank;
 pub mod classic;
 pub mod depth;
 pub mod error;
+pub mod frame_format;
 pub mod image_io;
 pub mod optics;
+pub mod planner;
 pub mod synth;
 
 pub use error::{Error, Result};
