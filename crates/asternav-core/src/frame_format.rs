@@ -72,7 +72,10 @@ pub enum FrameFormatError {
 }
 
 fn fourcc_text(code: [u8; 4]) -> String {
-    code.iter().flat_map(|b| b.escape_ascii()).map(char::from).collect()
+    code.iter()
+        .flat_map(|b| b.escape_ascii())
+        .map(char::from)
+        .collect()
 }
 
 /// The colour filter order of a Bayer sensor's top-left 2 × 2 block, read row by row.
@@ -228,9 +231,7 @@ impl PixelFormat {
     pub fn white_level_dn(&self) -> u16 {
         match self {
             Self::Grey => 255,
-            Self::Y10 | Self::Y10Packed | Self::Bayer10 { .. } | Self::Bayer10Packed { .. } => {
-                1023
-            }
+            Self::Y10 | Self::Y10Packed | Self::Bayer10 { .. } | Self::Bayer10Packed { .. } => 1023,
             Self::Y12 | Self::Bayer12 { .. } | Self::Bayer12Packed { .. } => 4095,
             Self::Y16 => u16::MAX,
         }
@@ -407,7 +408,8 @@ fn convert<'a>(
             let (top, bottom) = (line(2 * row), line(2 * row + 1));
             for (column, value) in out_row.iter_mut().enumerate() {
                 let (left, right) = (2 * column, 2 * column + 1);
-                let sum = read(top, left) + read(top, right) + read(bottom, left) + read(bottom, right);
+                let sum =
+                    read(top, left) + read(top, right) + read(bottom, left) + read(bottom, right);
                 // Sums of four 16-bit values are below 2^18, exact in f32.
                 *value = to_linear.apply(sum as f32 * 0.25);
             }
@@ -446,7 +448,12 @@ mod tests {
 
     const ALL_PATTERNS: [BayerPattern; 4] = PATTERNS;
 
-    fn layout(format: PixelFormat, width_px: usize, height_px: usize, stride: usize) -> FrameLayout {
+    fn layout(
+        format: PixelFormat,
+        width_px: usize,
+        height_px: usize,
+        stride: usize,
+    ) -> FrameLayout {
         FrameLayout {
             format,
             width_px,
@@ -476,12 +483,42 @@ mod tests {
             (b"Y10 ", PixelFormat::Y10),
             (b"Y16 ", PixelFormat::Y16),
             (b"Y10P", PixelFormat::Y10Packed),
-            (b"RG10", PixelFormat::Bayer10 { pattern: BayerPattern::Rggb }),
-            (b"BA10", PixelFormat::Bayer10 { pattern: BayerPattern::Grbg }),
-            (b"BG12", PixelFormat::Bayer12 { pattern: BayerPattern::Bggr }),
-            (b"pRAA", PixelFormat::Bayer10Packed { pattern: BayerPattern::Rggb }),
-            (b"pgAA", PixelFormat::Bayer10Packed { pattern: BayerPattern::Grbg }),
-            (b"pGCC", PixelFormat::Bayer12Packed { pattern: BayerPattern::Gbrg }),
+            (
+                b"RG10",
+                PixelFormat::Bayer10 {
+                    pattern: BayerPattern::Rggb,
+                },
+            ),
+            (
+                b"BA10",
+                PixelFormat::Bayer10 {
+                    pattern: BayerPattern::Grbg,
+                },
+            ),
+            (
+                b"BG12",
+                PixelFormat::Bayer12 {
+                    pattern: BayerPattern::Bggr,
+                },
+            ),
+            (
+                b"pRAA",
+                PixelFormat::Bayer10Packed {
+                    pattern: BayerPattern::Rggb,
+                },
+            ),
+            (
+                b"pgAA",
+                PixelFormat::Bayer10Packed {
+                    pattern: BayerPattern::Grbg,
+                },
+            ),
+            (
+                b"pGCC",
+                PixelFormat::Bayer12Packed {
+                    pattern: BayerPattern::Gbrg,
+                },
+            ),
         ];
         for (code, format) in cases {
             assert_eq!(PixelFormat::from_fourcc(*code), Ok(format));
@@ -706,15 +743,23 @@ mod tests {
             let format = PixelFormat::from_fourcc(codes[rng.random_range(0..codes.len())]).unwrap();
             let (w, h) = (rng.random_range(0..9), rng.random_range(0..9));
             let stride = rng.random_range(0..24);
-            let raw: Vec<u8> = (0..rng.random_range(0..200)).map(|_| rng.random()).collect();
+            let raw: Vec<u8> = (0..rng.random_range(0..200))
+                .map(|_| rng.random())
+                .collect();
             let (ow, oh) = format.output_size(w, h);
             let mut out = vec![f32::NAN; ow * oh + usize::from(rng.random_bool(0.1))];
             let black = rng.random_range(0..300);
             if decode(&layout(format, w, h, stride), black, &raw, &mut out).is_ok() {
                 decoded_ok += 1;
-                assert!(out.iter().all(|v| (0.0..=1.0).contains(v)), "{format:?} {out:?}");
+                assert!(
+                    out.iter().all(|v| (0.0..=1.0).contains(v)),
+                    "{format:?} {out:?}"
+                );
             }
         }
-        assert!(decoded_ok > 100, "only {decoded_ok} random layouts were valid");
+        assert!(
+            decoded_ok > 100,
+            "only {decoded_ok} random layouts were valid"
+        );
     }
 }

@@ -1,1 +1,691 @@
-//! placeholder
+//! The navigation policy (paper §IV, after Ajna and PeAR): keep flying straight and add only
+//! the lateral and vertical motion that dodges obstacles nearer than the foreground depth
+//! Z_F. This module owns the potential-field planner that turns one frame's perception
+//! output into a body-frame velocity command, and the pinhole intrinsics it back-projects
+//! with.
+//!
+//! Two inputs, one output:
+//! - **Depth** ([`DepthMap`], AsterNet): a pixel is foreground when its depth minus
+//!   `caution_sigmas` standard deviations is nearer than Z_F. Each foreground pixel, back
+//!   projected to a point p at that cautious depth z, pushes with −(p / z) / z²; the summed
+//!   push, per pixel of the frame, is added to a unit pull straight ahead.
+//! - **Foreground mask** (the classical DoG path): when the central window holds
+//!   foreground, steer toward the centroid of the largest free region (PeAR's rule).
+//!
+//! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
+//! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
+//! clamped (keeping its direction), low-pass filtered and rate limited, in that order, so
+//! the output always respects the limits and is finite whatever the input holds.
+
+use ndarray::ArrayView2;
+use serde::{Deserialize, Serialize};
+
+use crate::depth::DepthMap;
+use crate::optics::Camera;
+
+/// Why the planner refused a configuration or an input.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlannerError {
+    /// A configuration key, intrinsic or argument is outside its range.
+    #[error("invalid planner parameter {name}: {reason}")]
+    InvalidParameter {
+        /// The key or argument, with its unit (e.g. `max_accel_mps2`).
+        name: &'static str,
+        /// Its allowed range and the value given.
+        reason: String,
+    },
+    /// An input plane's size differs from the intrinsics'.
+    #[error(
+        "{what} is {}×{} px (rows × columns) but the planner's intrinsics are {}×{} px; \
+         scale them with Intrinsics::scaled_to",
+        got.0, got.1, expected.0, expected.1
+    )]
+    SizeMismatch {
+        /// Which plane (`depth_m`, `sigma_m` or `foreground`).
+        what: &'static str,
+        /// (rows, columns) of the intrinsics.
+        expected: (usize, usize),
+        /// (rows, columns) given.
+        got: (usize, usize),
+    },
+}
+
+fn invalid(name: &'static str, reason: String) -> PlannerError {
+    PlannerError::InvalidParameter { name, reason }
+}
+
+/// Pinhole intrinsics of the frames the planner sees, pixel centres at integers.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Intrinsics {
+    /// Horizontal focal length, px.
+    pub fx_px: f64,
+    /// Vertical focal length, px.
+    pub fy_px: f64,
+    /// Principal point column, px.
+    pub cx_px: f64,
+    /// Principal point row, px.
+    pub cy_px: f64,
+    /// Columns.
+    pub width_px: usize,
+    /// Rows.
+    pub height_px: usize,
+}
+
+impl Intrinsics {
+    /// The camera's intrinsics at its working resolution.
+    pub fn from_camera(camera: &Camera) -> Self {
+        let focal_px = camera.focal_length_px();
+        let (cx_px, cy_px) = camera.principal_point_px();
+        Self {
+            fx_px: focal_px,
+            fy_px: focal_px,
+            cx_px,
+            cy_px,
+            width_px: camera.sensor.working_width_px as usize,
+            height_px: camera.sensor.working_height_px as usize,
+        }
+    }
+
+    /// The same camera seen at `width_px × height_px` (a depth map resized from the frame):
+    /// each axis scales by its size ratio, about the pixel edges, so the principal point of
+    /// a centred camera stays centred.
+    pub fn scaled_to(&self, width_px: usize, height_px: usize) -> Self {
+        let scale_x = width_px as f64 / self.width_px as f64;
+        let scale_y = height_px as f64 / self.height_px as f64;
+        Self {
+            fx_px: self.fx_px * scale_x,
+            fy_px: self.fy_px * scale_y,
+            cx_px: (self.cx_px + 0.5) * scale_x - 0.5,
+            cy_px: (self.cy_px + 0.5) * scale_y - 0.5,
+            width_px,
+            height_px,
+        }
+    }
+
+    /// The point in the camera frame (metres) seen at pixel (`column`, `row`) at `depth_m`
+    /// along the optical axis.
+    pub fn back_project(&self, column: f64, row: f64, depth_m: f64) -> [f64; 3] {
+        [
+            (column - self.cx_px) / self.fx_px * depth_m,
+            (row - self.cy_px) / self.fy_px * depth_m,
+            depth_m,
+        ]
+    }
+
+    /// Checks for positive focal lengths and a non-empty, finite image.
+    ///
+    /// # Errors
+    /// [`PlannerError::InvalidParameter`] naming the field.
+    pub fn validate(&self) -> Result<(), PlannerError> {
+        for (name, value) in [("fx_px", self.fx_px), ("fy_px", self.fy_px)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(
+                    name,
+                    format!("must be finite and > 0, got {value}"),
+                ));
+            }
+        }
+        for (name, value) in [("cx_px", self.cx_px), ("cy_px", self.cy_px)] {
+            if !value.is_finite() {
+                return Err(invalid(name, format!("must be finite, got {value}")));
+            }
+        }
+        for (name, value) in [("width_px", self.width_px), ("height_px", self.height_px)] {
+            if value == 0 {
+                return Err(invalid(name, "must be > 0".to_owned()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The planner's gains and limits. Defaults suit the paper's 210 mm drone flying at
+/// 0.5 m/s through obstacles at 0.5–2.5 m.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerConfig {
+    /// Cruise speed straight ahead, m/s, (0, 10]. Lateral and vertical dodges scale with it
+    /// so the dodge angle stays the same at any speed.
+    pub forward_speed_mps: f64,
+    /// Z_F: obstacles nearer than this along the optical axis are foreground and get
+    /// dodged, m, (0, 20]. The paper uses 0.5–1 m by scene clutter and speed.
+    pub foreground_depth_m: f64,
+    /// Depth mode: how many standard deviations a depth is moved nearer before the Z_F test,
+    /// so unsure pixels count as nearer, [0, 10].
+    pub caution_sigmas: f64,
+    /// Depth mode: cautious depths nearer than this count as this near, so one close pixel
+    /// cannot outweigh the scene, m, (0, foreground_depth_m].
+    pub min_range_m: f64,
+    /// Depth mode: push per unit pull, m². The push is the mean over the frame's pixels of
+    /// −(x/z, y/z)/z² over the foreground, so a wall over the left half of the default
+    /// camera's view at 1 m pushes with about 0.05 m⁻²: the default 20 then dodges at about
+    /// 1 m/s per 1 m/s of cruise, [0, 10000].
+    pub repulsive_gain_m2: f64,
+    /// Foreground mode: dodge speed per unit of the free centroid's image offset
+    /// ((u − c_x)/f_x, (v − c_y)/f_y), per m/s of cruise. The default camera's image edge
+    /// is 0.19 off-centre, [0, 1000].
+    pub free_space_gain: f64,
+    /// Largest right/left speed, m/s, (0, 10].
+    pub max_lateral_mps: f64,
+    /// Largest up/down speed, m/s, (0, 10].
+    pub max_vertical_mps: f64,
+    /// Largest change of the command vector per second, m/s², (0, 100]: the rate limit.
+    pub max_accel_mps2: f64,
+    /// Time constant of the first-order low-pass on the command, s, [0, 10]; 0 turns it off.
+    pub smoothing_time_s: f64,
+    /// Foreground covering less than this share of the frame (or of the central window) is
+    /// ignored as specks, [0, 1).
+    pub min_foreground_fraction: f64,
+    /// Side of the central window as a share of each image side, (0, 1].
+    pub central_window_fraction: f64,
+    /// Share of the cruise speed kept when foreground fills the central window, [0, 1]; the
+    /// speed falls linearly with the window's foreground share.
+    pub blocked_speed_fraction: f64,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            forward_speed_mps: 0.5,
+            foreground_depth_m: 1.25,
+            caution_sigmas: 1.0,
+            min_range_m: 0.1,
+            repulsive_gain_m2: 20.0,
+            free_space_gain: 10.0,
+            max_lateral_mps: 1.0,
+            max_vertical_mps: 0.5,
+            max_accel_mps2: 2.0,
+            smoothing_time_s: 0.15,
+            min_foreground_fraction: 0.002,
+            central_window_fraction: 0.4,
+            blocked_speed_fraction: 0.25,
+        }
+    }
+}
+
+/// An interval end: whether the bound itself is allowed.
+#[derive(Clone, Copy)]
+enum End {
+    Open(f64),
+    Closed(f64),
+}
+
+fn check_range(name: &'static str, value: f64, low: End, high: End) -> Result<(), PlannerError> {
+    let above = match low {
+        End::Open(bound) => value > bound,
+        End::Closed(bound) => value >= bound,
+    };
+    let below = match high {
+        End::Open(bound) => value < bound,
+        End::Closed(bound) => value <= bound,
+    };
+    if above && below {
+        return Ok(());
+    }
+    let low = match low {
+        End::Open(bound) => format!("({bound}"),
+        End::Closed(bound) => format!("[{bound}"),
+    };
+    let high = match high {
+        End::Open(bound) => format!("{bound})"),
+        End::Closed(bound) => format!("{bound}]"),
+    };
+    Err(invalid(
+        name,
+        format!("must be in {low}, {high}, got {value}"),
+    ))
+}
+
+impl PlannerConfig {
+    /// Checks every key against its documented range.
+    ///
+    /// # Errors
+    /// [`PlannerError::InvalidParameter`] naming the first bad key, its range and value.
+    pub fn validate(&self) -> Result<(), PlannerError> {
+        use End::{Closed, Open};
+        let checks = [
+            (
+                "forward_speed_mps",
+                self.forward_speed_mps,
+                Open(0.0),
+                Closed(10.0),
+            ),
+            (
+                "foreground_depth_m",
+                self.foreground_depth_m,
+                Open(0.0),
+                Closed(20.0),
+            ),
+            (
+                "caution_sigmas",
+                self.caution_sigmas,
+                Closed(0.0),
+                Closed(10.0),
+            ),
+            (
+                "min_range_m",
+                self.min_range_m,
+                Open(0.0),
+                Closed(self.foreground_depth_m),
+            ),
+            (
+                "repulsive_gain_m2",
+                self.repulsive_gain_m2,
+                Closed(0.0),
+                Closed(1e4),
+            ),
+            (
+                "free_space_gain",
+                self.free_space_gain,
+                Closed(0.0),
+                Closed(1e3),
+            ),
+            (
+                "max_lateral_mps",
+                self.max_lateral_mps,
+                Open(0.0),
+                Closed(10.0),
+            ),
+            (
+                "max_vertical_mps",
+                self.max_vertical_mps,
+                Open(0.0),
+                Closed(10.0),
+            ),
+            (
+                "max_accel_mps2",
+                self.max_accel_mps2,
+                Open(0.0),
+                Closed(100.0),
+            ),
+            (
+                "smoothing_time_s",
+                self.smoothing_time_s,
+                Closed(0.0),
+                Closed(10.0),
+            ),
+            (
+                "min_foreground_fraction",
+                self.min_foreground_fraction,
+                Closed(0.0),
+                Open(1.0),
+            ),
+            (
+                "central_window_fraction",
+                self.central_window_fraction,
+                Open(0.0),
+                Closed(1.0),
+            ),
+            (
+                "blocked_speed_fraction",
+                self.blocked_speed_fraction,
+                Closed(0.0),
+                Closed(1.0),
+            ),
+        ];
+        // NaN fails every comparison, so it is reported like any other out-of-range value.
+        for (name, value, low, high) in checks {
+            check_range(name, value, low, high)?;
+        }
+        Ok(())
+    }
+}
+
+/// One frame's perception output.
+#[derive(Debug, Clone, Copy)]
+pub enum PlannerInput<'a> {
+    /// Metric depth with its uncertainty (AsterNet).
+    Depth(&'a DepthMap),
+    /// Foreground (`true`) / background mask at Z_F (the classical DoG path).
+    Foreground(ArrayView2<'a, bool>),
+}
+
+/// A velocity in the MAVLink body frame FRD, m/s.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct VelocityCommand {
+    /// Along the body's nose.
+    pub forward_mps: f32,
+    /// Toward the body's right.
+    pub right_mps: f32,
+    /// Toward the ground (body down).
+    pub down_mps: f32,
+}
+
+impl VelocityCommand {
+    /// Hover in place.
+    pub const HOLD: Self = Self {
+        forward_mps: 0.0,
+        right_mps: 0.0,
+        down_mps: 0.0,
+    };
+
+    /// Whether every component is finite.
+    pub fn is_finite(&self) -> bool {
+        self.forward_mps.is_finite() && self.right_mps.is_finite() && self.down_mps.is_finite()
+    }
+
+    fn from_frd([forward, right, down]: [f64; 3]) -> Self {
+        Self {
+            forward_mps: forward as f32,
+            right_mps: right as f32,
+            down_mps: down as f32,
+        }
+    }
+}
+
+/// What the planner decided for one frame, with what it saw (for telemetry).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Plan {
+    /// The command to send: clamped, smoothed and rate limited.
+    pub command: VelocityCommand,
+    /// This frame's clamped command before smoothing and rate limiting.
+    pub target: VelocityCommand,
+    /// Share of the frame's pixels that are foreground (specks included).
+    pub foreground_fraction: f32,
+    /// Share of the central window's pixels that are foreground.
+    pub central_foreground_fraction: f32,
+    /// Depth mode: the nearest cautious foreground depth, m; `None` without foreground or in
+    /// foreground mode.
+    pub nearest_foreground_m: Option<f32>,
+}
+
+/// What one frame's input says, before the limits.
+struct Scene {
+    foreground_pixels: usize,
+    central_pixels: usize,
+    /// (right, down) dodge per m/s of cruise, before the speck filter and clamps.
+    dodge: [f64; 2],
+    nearest_m: Option<f64>,
+}
+
+/// The potential-field planner. It keeps its scratch buffers and its last command, so a
+/// planner allocates nothing per frame after its first foreground-mode frame.
+#[derive(Debug, Clone)]
+pub struct Planner {
+    config: PlannerConfig,
+    intrinsics: Intrinsics,
+    /// (u − c_x)/f_x per column: x/z of the ray through the pixel centre.
+    column_slope: Vec<f64>,
+    /// (v − c_y)/f_y per row.
+    row_slope: Vec<f64>,
+    central_rows: std::ops::Range<usize>,
+    central_columns: std::ops::Range<usize>,
+    /// Foreground mode: free-region label per pixel (0 = not yet visited).
+    labels: Vec<u32>,
+    /// Foreground mode: flood-fill stack; each pixel enters it at most once.
+    stack: Vec<usize>,
+    /// The last command, FRD m/s.
+    previous_frd: [f64; 3],
+}
+
+/// The centred `fraction` of `0..len`, at least one element.
+fn central_range(len: usize, fraction: f64) -> std::ops::Range<usize> {
+    let inner = ((len as f64 * fraction).round() as usize).clamp(1, len);
+    let start = (len - inner) / 2;
+    start..start + inner
+}
+
+impl Planner {
+    /// A planner for frames of the intrinsics' size, starting from [`VelocityCommand::HOLD`].
+    ///
+    /// # Errors
+    /// [`PlannerError::InvalidParameter`] for a bad config key or intrinsic.
+    pub fn new(config: PlannerConfig, intrinsics: Intrinsics) -> Result<Self, PlannerError> {
+        config.validate()?;
+        intrinsics.validate()?;
+        let slopes = |len: usize, centre: f64, focal: f64| -> Vec<f64> {
+            (0..len).map(|i| (i as f64 - centre) / focal).collect()
+        };
+        Ok(Self {
+            column_slope: slopes(intrinsics.width_px, intrinsics.cx_px, intrinsics.fx_px),
+            row_slope: slopes(intrinsics.height_px, intrinsics.cy_px, intrinsics.fy_px),
+            central_rows: central_range(intrinsics.height_px, config.central_window_fraction),
+            central_columns: central_range(intrinsics.width_px, config.central_window_fraction),
+            labels: Vec::new(),
+            stack: Vec::new(),
+            previous_frd: [0.0; 3],
+            config,
+            intrinsics,
+        })
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &PlannerConfig {
+        &self.config
+    }
+
+    /// The intrinsics in use.
+    pub fn intrinsics(&self) -> &Intrinsics {
+        &self.intrinsics
+    }
+
+    /// Forgets the smoothing and rate-limit state: the next command ramps up from hover, as
+    /// after a fail-safe hold.
+    pub fn reset(&mut self) {
+        self.previous_frd = [0.0; 3];
+    }
+
+    /// Plans one frame, `dt_s` after the previous one. Invalid pixels (depth 0 or negative,
+    /// non-finite depth or sigma, negative sigma) are ignored: telling an empty or broken map
+    /// from a clear view is the caller's fail-safe (see [`DepthMap::valid_fraction`]).
+    ///
+    /// # Errors
+    /// [`PlannerError::SizeMismatch`] when the input's size differs from the intrinsics',
+    /// [`PlannerError::InvalidParameter`] for a `dt_s` that is not finite and > 0.
+    pub fn plan(&mut self, input: PlannerInput<'_>, dt_s: f32) -> Result<Plan, PlannerError> {
+        if !(dt_s.is_finite() && dt_s > 0.0) {
+            return Err(invalid(
+                "dt_s",
+                format!("must be finite and > 0, got {dt_s}"),
+            ));
+        }
+        let scene = match input {
+            PlannerInput::Depth(map) => {
+                self.check_size("depth_m", map.depth_m.dim())?;
+                self.check_size("sigma_m", map.sigma_m.dim())?;
+                self.depth_scene(map)
+            }
+            PlannerInput::Foreground(mask) => {
+                self.check_size("foreground", mask.dim())?;
+                self.foreground_scene(mask)
+            }
+        };
+        let target = self.target(&scene);
+        let command = self.smooth_and_limit(target, f64::from(dt_s));
+        let pixels = self.intrinsics.width_px * self.intrinsics.height_px;
+        Ok(Plan {
+            command: VelocityCommand::from_frd(command),
+            target: VelocityCommand::from_frd(target),
+            foreground_fraction: (scene.foreground_pixels as f64 / pixels as f64) as f32,
+            central_foreground_fraction: self.central_fraction(scene.central_pixels) as f32,
+            nearest_foreground_m: scene.nearest_m.map(|z| z as f32),
+        })
+    }
+
+    fn check_size(&self, what: &'static str, got: (usize, usize)) -> Result<(), PlannerError> {
+        let expected = (self.intrinsics.height_px, self.intrinsics.width_px);
+        if got == expected {
+            Ok(())
+        } else {
+            Err(PlannerError::SizeMismatch {
+                what,
+                expected,
+                got,
+            })
+        }
+    }
+
+    fn central_fraction(&self, central_pixels: usize) -> f64 {
+        central_pixels as f64 / (self.central_rows.len() * self.central_columns.len()) as f64
+    }
+
+    fn is_central(&self, row: usize, column: usize) -> bool {
+        self.central_rows.contains(&row) && self.central_columns.contains(&column)
+    }
+
+    fn depth_scene(&self, map: &DepthMap) -> Scene {
+        let config = &self.config;
+        let mut scene = Scene {
+            foreground_pixels: 0,
+            central_pixels: 0,
+            dodge: [0.0; 2],
+            nearest_m: None,
+        };
+        let mut push = [0.0f64; 2];
+        let rows = map.depth_m.rows().into_iter().zip(map.sigma_m.rows());
+        for (row, (depths, sigmas)) in rows.enumerate() {
+            for (column, (&depth_m, &sigma_m)) in depths.iter().zip(sigmas).enumerate() {
+                let (depth_m, sigma_m) = (f64::from(depth_m), f64::from(sigma_m));
+                let valid = depth_m.is_finite() && depth_m > 0.0 && sigma_m.is_finite();
+                if !valid || sigma_m < 0.0 {
+                    continue;
+                }
+                let cautious_m = depth_m - config.caution_sigmas * sigma_m;
+                if cautious_m >= config.foreground_depth_m {
+                    continue;
+                }
+                scene.foreground_pixels += 1;
+                scene.central_pixels += usize::from(self.is_central(row, column));
+                let z_m = cautious_m.max(config.min_range_m);
+                scene.nearest_m = Some(scene.nearest_m.map_or(z_m, |n: f64| n.min(z_m)));
+                // The push of point p = z·(x/z, y/z, 1) is −(p/z)/z²: depth rather than range
+                // makes a frontoparallel wall push evenly (range differs by < 3 % in the
+                // 22° field) and keeps the lateral push linear in the image offset, so an
+                // obstacle at one depth is always dodged away from its centroid.
+                let weight = 1.0 / (z_m * z_m);
+                push[0] -= self.column_slope[column] * weight;
+                push[1] -= self.row_slope[row] * weight;
+            }
+        }
+        let pixels = map.depth_m.len() as f64;
+        scene.dodge = push.map(|p| config.repulsive_gain_m2 * p / pixels);
+        scene
+    }
+
+    fn foreground_scene(&mut self, mask: ArrayView2<'_, bool>) -> Scene {
+        let mut foreground_pixels = 0;
+        let mut central_pixels = 0;
+        for ((row, column), &foreground) in mask.indexed_iter() {
+            if foreground {
+                foreground_pixels += 1;
+                central_pixels += usize::from(self.is_central(row, column));
+            }
+        }
+        let mut scene = Scene {
+            foreground_pixels,
+            central_pixels,
+            dodge: [0.0; 2],
+            nearest_m: None,
+        };
+        // PeAR steers only when the way ahead is blocked.
+        if self.central_fraction(central_pixels) >= self.config.min_foreground_fraction
+            && central_pixels > 0
+        {
+            if let Some((row, column)) = self.largest_free_centroid(mask) {
+                let gain = self.config.free_space_gain;
+                let intrinsics = &self.intrinsics;
+                scene.dodge = [
+                    gain * (column - intrinsics.cx_px) / intrinsics.fx_px,
+                    gain * (row - intrinsics.cy_px) / intrinsics.fy_px,
+                ];
+            }
+        }
+        scene
+    }
+
+    /// The (row, column) centroid of the largest 4-connected background region, or `None`
+    /// when the whole frame is foreground. Ties go to the region found first in raster
+    /// order.
+    fn largest_free_centroid(&mut self, mask: ArrayView2<'_, bool>) -> Option<(f64, f64)> {
+        let (height, width) = mask.dim();
+        self.labels.clear();
+        self.labels.resize(height * width, 0);
+        self.stack.clear();
+        self.stack.reserve(height * width);
+        let mut best: Option<(usize, f64, f64)> = None;
+        let mut label = 0u32;
+        for start in 0..height * width {
+            if self.labels[start] != 0 || mask[[start / width, start % width]] {
+                continue;
+            }
+            label += 1;
+            self.labels[start] = label;
+            self.stack.push(start);
+            let (mut count, mut row_sum, mut column_sum) = (0usize, 0.0f64, 0.0f64);
+            while let Some(pixel) = self.stack.pop() {
+                let (row, column) = (pixel / width, pixel % width);
+                count += 1;
+                row_sum += row as f64;
+                column_sum += column as f64;
+                let neighbours = [
+                    (row > 0).then(|| pixel - width),
+                    (row + 1 < height).then(|| pixel + width),
+                    (column > 0).then(|| pixel - 1),
+                    (column + 1 < width).then(|| pixel + 1),
+                ];
+                for next in neighbours.into_iter().flatten() {
+                    if self.labels[next] == 0 && !mask[[next / width, next % width]] {
+                        self.labels[next] = label;
+                        self.stack.push(next);
+                    }
+                }
+            }
+            if best.is_none_or(|(best_count, _, _)| count > best_count) {
+                best = Some((count, row_sum, column_sum));
+            }
+        }
+        best.map(|(count, row_sum, column_sum)| (row_sum / count as f64, column_sum / count as f64))
+    }
+
+    /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre, plus
+    /// the dodge scaled down as a whole (keeping its direction) to fit the lateral and
+    /// vertical limits.
+    fn target(&self, scene: &Scene) -> [f64; 3] {
+        let config = &self.config;
+        let pixels = (self.intrinsics.width_px * self.intrinsics.height_px) as f64;
+        let speck = config.min_foreground_fraction;
+        let central = self.central_fraction(scene.central_pixels);
+        let central = if central >= speck { central } else { 0.0 };
+        let forward_mps =
+            config.forward_speed_mps * (1.0 - (1.0 - config.blocked_speed_fraction) * central);
+        if (scene.foreground_pixels as f64 / pixels) < speck || scene.foreground_pixels == 0 {
+            return [forward_mps, 0.0, 0.0];
+        }
+        let [right, down] = scene.dodge.map(|d| d * config.forward_speed_mps);
+        let mut scale = 1.0f64;
+        if right.abs() > config.max_lateral_mps {
+            scale = scale.min(config.max_lateral_mps / right.abs());
+        }
+        if down.abs() > config.max_vertical_mps {
+            scale = scale.min(config.max_vertical_mps / down.abs());
+        }
+        [forward_mps, right * scale, down * scale]
+    }
+
+    /// First-order low-pass toward `target`, then at most `max_accel_mps2 · dt_s` of change
+    /// (as a vector). Both move along the segment from the last command toward the target,
+    /// so the result stays inside the limits the target respects.
+    fn smooth_and_limit(&mut self, target: [f64; 3], dt_s: f64) -> [f64; 3] {
+        let config = &self.config;
+        let alpha = if config.smoothing_time_s > 0.0 {
+            1.0 - (-dt_s / config.smoothing_time_s).exp()
+        } else {
+            1.0
+        };
+        let previous = self.previous_frd;
+        let step: [f64; 3] = std::array::from_fn(|i| alpha * (target[i] - previous[i]));
+        let norm = step.iter().map(|s| s * s).sum::<f64>().sqrt();
+        let max_step = config.max_accel_mps2 * dt_s;
+        let shrink = if norm > max_step {
+            max_step / norm
+        } else {
+            1.0
+        };
+        let command = std::array::from_fn(|i| previous[i] + step[i] * shrink);
+        self.previous_frd = command;
+        command
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,467 @@
+use ndarray::{Array2, s};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+
+/// 64 × 48 px, f = 100 px, centred: slopes (u − 31.5)/100 are easy to sum by hand.
+fn intrinsics() -> Intrinsics {
+    Intrinsics {
+        fx_px: 100.0,
+        fy_px: 100.0,
+        cx_px: 31.5,
+        cy_px: 23.5,
+        width_px: 64,
+        height_px: 48,
+    }
+}
+
+fn planner() -> Planner {
+    Planner::new(PlannerConfig::default(), intrinsics()).unwrap()
+}
+
+fn depth_map(depth_m: Array2<f32>, sigma_m: f32) -> DepthMap {
+    let sigma_m = Array2::from_elem(depth_m.dim(), sigma_m);
+    DepthMap { depth_m, sigma_m }
+}
+
+fn open_scene() -> Array2<f32> {
+    Array2::from_elem((48, 64), 3.0)
+}
+
+fn plan_depth(map: &DepthMap) -> Plan {
+    planner().plan(PlannerInput::Depth(map), 0.05).unwrap()
+}
+
+fn close(a: f32, b: f64, tol: f64) -> bool {
+    (f64::from(a) - b).abs() <= tol
+}
+
+#[test]
+fn back_projection_matches_a_hand_computed_point() {
+    let intrinsics = Intrinsics {
+        fx_px: 200.0,
+        fy_px: 100.0,
+        cx_px: 10.0,
+        cy_px: 5.0,
+        width_px: 40,
+        height_px: 30,
+    };
+    // x = (30 − 10)/200 · 2 = 0.2, y = (25 − 5)/100 · 2 = 0.4.
+    assert_eq!(intrinsics.back_project(30.0, 25.0, 2.0), [0.2, 0.4, 2.0]);
+}
+
+#[test]
+fn camera_intrinsics_invert_the_camera_projection() {
+    let camera = Camera::default();
+    let intrinsics = Intrinsics::from_camera(&camera);
+    assert_eq!((intrinsics.width_px, intrinsics.height_px), (384, 288));
+    assert_eq!((intrinsics.cx_px, intrinsics.cy_px), (191.5, 143.5));
+    let point = intrinsics.back_project(300.0, 20.0, 1.7);
+    let (u, v) = camera.project(point).unwrap();
+    assert!(
+        (u - 300.0).abs() < 1e-9 && (v - 20.0).abs() < 1e-9,
+        "{u} {v}"
+    );
+
+    let half = intrinsics.scaled_to(192, 144);
+    assert_eq!(half.fx_px, intrinsics.fx_px / 2.0);
+    // The centre of a 192 × 144 image, pixel centres at integers.
+    assert_eq!((half.cx_px, half.cy_px), (95.5, 71.5));
+}
+
+#[test]
+fn bad_intrinsics_are_named() {
+    let mut bad = intrinsics();
+    bad.fy_px = 0.0;
+    let err = Planner::new(PlannerConfig::default(), bad).unwrap_err();
+    assert!(err.to_string().contains("fy_px"), "{err}");
+    let mut bad = intrinsics();
+    bad.width_px = 0;
+    let err = Planner::new(PlannerConfig::default(), bad).unwrap_err();
+    assert!(err.to_string().contains("width_px"), "{err}");
+}
+
+#[test]
+fn obstacle_on_the_left_half_is_dodged_right_by_the_hand_computed_amount() {
+    let mut depth = open_scene();
+    depth.slice_mut(s![.., ..32]).fill(1.2);
+    let plan = plan_depth(&depth_map(depth, 0.0));
+    // Per row Σ_{u<32} (31.5 − u)/100 = 5.12; 48 rows at 1/1.2² over 3072 px, times the
+    // gain 20 and the cruise 0.5 m/s: 0.5555… m/s.
+    let right = 5.12 * 48.0 / 1.44 / 3072.0 * 20.0 * 0.5;
+    assert!(close(plan.target.right_mps, right, 1e-6), "{plan:?}");
+    assert!(plan.target.down_mps.abs() < 1e-6, "{plan:?}");
+    // The central window is columns 19..45: half of it is foreground.
+    assert!(close(plan.central_foreground_fraction, 0.5, 1e-6));
+    assert!(close(
+        plan.target.forward_mps,
+        0.5 * (1.0 - 0.75 * 0.5),
+        1e-6
+    ));
+    assert!(close(plan.foreground_fraction, 0.5, 1e-6));
+    assert_eq!(plan.nearest_foreground_m, Some(1.2));
+    assert!(plan.command.right_mps > 0.0);
+}
+
+#[test]
+fn obstacle_on_top_is_dodged_down() {
+    let mut depth = open_scene();
+    depth.slice_mut(s![..24, ..]).fill(0.8);
+    let plan = plan_depth(&depth_map(depth, 0.05));
+    assert!(plan.target.down_mps > 0.1, "{plan:?}");
+    assert!(plan.command.down_mps > 0.0, "{plan:?}");
+    assert!(plan.target.right_mps.abs() < 1e-6, "{plan:?}");
+}
+
+/// Random rectangles at one depth; returns the map and the foreground's pixel centroid
+/// offset from the principal point.
+fn blob_scene(rng: &mut ChaCha8Rng) -> (DepthMap, [f64; 2]) {
+    let background = if rng.random_bool(0.5) { 3.0 } else { 0.0 };
+    let mut depth = Array2::from_elem((48, 64), background);
+    let obstacle_m = rng.random_range(0.5..1.2);
+    for _ in 0..rng.random_range(1..4) {
+        let (row, column) = (rng.random_range(0..48), rng.random_range(0..64));
+        let (rows, columns) = (rng.random_range(1..30), rng.random_range(1..30));
+        depth
+            .slice_mut(s![
+                row..(row + rows).min(48),
+                column..(column + columns).min(64)
+            ])
+            .fill(obstacle_m);
+    }
+    let (mut sum, mut count) = ([0.0; 2], 0.0);
+    for ((row, column), &z) in depth.indexed_iter() {
+        if z == obstacle_m {
+            sum[0] += column as f64 - 31.5;
+            sum[1] += row as f64 - 23.5;
+            count += 1.0;
+        }
+    }
+    let sigma_m = rng.random_range(0.0..0.04);
+    (depth_map(depth, sigma_m), sum.map(|s| s / count))
+}
+
+#[test]
+fn random_blobs_are_never_dodged_toward_their_centroid() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut dodged = 0;
+    for _ in 0..200 {
+        let (map, centroid) = blob_scene(&mut rng);
+        let plan = plan_depth(&map);
+        for command in [plan.target, plan.command] {
+            let toward = f64::from(command.right_mps) * centroid[0]
+                + f64::from(command.down_mps) * centroid[1];
+            assert!(toward <= 1e-9, "{plan:?} centroid {centroid:?}");
+        }
+        dodged += usize::from(plan.target.right_mps.hypot(plan.target.down_mps) > 0.01);
+    }
+    assert!(dodged > 150, "only {dodged} of 200 scenes were dodged");
+}
+
+#[test]
+fn limits_and_rate_limit_hold_under_any_input() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut planner = planner();
+    let config = planner.config().clone();
+    let specials = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        0.0,
+        -1.0,
+        1e-30,
+        1e30,
+    ];
+    let mut previous = VelocityCommand::HOLD;
+    let tol = 1e-5;
+    for tick in 0..300 {
+        let dt_s = rng.random_range(0.001..0.2);
+        let mut draw = |scale: f32| {
+            if rng.random_bool(0.2) {
+                specials[rng.random_range(0..specials.len())]
+            } else {
+                rng.random_range(0.0..scale)
+            }
+        };
+        let plan = if tick % 4 == 3 {
+            let mask = Array2::from_shape_simple_fn((48, 64), || draw(1.0) > 0.5);
+            planner.plan(PlannerInput::Foreground(mask.view()), dt_s)
+        } else {
+            let depth_m = Array2::from_shape_simple_fn((48, 64), || draw(3.0));
+            let sigma_m = Array2::from_shape_simple_fn((48, 64), || draw(1.0));
+            planner.plan(PlannerInput::Depth(&DepthMap { depth_m, sigma_m }), dt_s)
+        }
+        .unwrap();
+        for command in [plan.command, plan.target] {
+            assert!(command.is_finite(), "{plan:?}");
+            assert!(f64::from(command.right_mps.abs()) <= config.max_lateral_mps + tol);
+            assert!(f64::from(command.down_mps.abs()) <= config.max_vertical_mps + tol);
+            assert!(command.forward_mps >= 0.0);
+            assert!(f64::from(command.forward_mps) <= config.forward_speed_mps + tol);
+        }
+        let step = [
+            plan.command.forward_mps - previous.forward_mps,
+            plan.command.right_mps - previous.right_mps,
+            plan.command.down_mps - previous.down_mps,
+        ];
+        let step_mps = f64::from(step.iter().map(|s| s * s).sum::<f32>().sqrt());
+        assert!(
+            step_mps <= config.max_accel_mps2 * f64::from(dt_s) + tol,
+            "tick {tick}"
+        );
+        previous = plan.command;
+    }
+}
+
+#[test]
+fn mirror_symmetric_scenes_do_not_dodge_sideways() {
+    let mut depth = open_scene();
+    // Columns 22..42 are symmetric about c_x = 31.5.
+    depth.slice_mut(s![10..20, 22..42]).fill(0.9);
+    let plan = plan_depth(&depth_map(depth, 0.1));
+    assert!(plan.target.right_mps.abs() < 1e-6, "{plan:?}");
+    assert!(plan.target.down_mps > 0.0, "{plan:?}");
+}
+
+#[test]
+fn mirroring_a_scene_negates_the_lateral_command() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..20 {
+        let depth_m = Array2::from_shape_simple_fn((48, 64), || rng.random_range(0.3f32..3.0));
+        let sigma_m = Array2::from_shape_simple_fn((48, 64), || rng.random_range(0.0f32..0.3));
+        let scene = DepthMap {
+            depth_m: depth_m.clone(),
+            sigma_m: sigma_m.clone(),
+        };
+        let mirrored = DepthMap {
+            depth_m: depth_m.slice(s![.., ..;-1]).to_owned(),
+            sigma_m: sigma_m.slice(s![.., ..;-1]).to_owned(),
+        };
+        let (a, b) = (plan_depth(&scene), plan_depth(&mirrored));
+        for (a, b) in [(a.target, b.target), (a.command, b.command)] {
+            assert!((a.right_mps + b.right_mps).abs() <= 1e-5, "{a:?} {b:?}");
+            assert!((a.down_mps - b.down_mps).abs() <= 1e-5, "{a:?} {b:?}");
+            assert!((a.forward_mps - b.forward_mps).abs() <= 1e-5, "{a:?} {b:?}");
+        }
+        assert!(
+            a.target.right_mps.abs() > 1e-4,
+            "scene too symmetric to test: {a:?}"
+        );
+    }
+}
+
+#[test]
+fn open_and_empty_scenes_converge_to_cruise_straight_ahead() {
+    for depth in [open_scene(), Array2::zeros((48, 64))] {
+        let map = depth_map(depth, 0.05);
+        let mut planner = planner();
+        let mut plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+        // From hover, the first step is the rate limit: 2 m/s² · 0.05 s.
+        assert!(close(plan.command.forward_mps, 0.1, 1e-6), "{plan:?}");
+        for _ in 0..200 {
+            plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+        }
+        assert!(close(plan.command.forward_mps, 0.5, 1e-4), "{plan:?}");
+        assert_eq!((plan.command.right_mps, plan.command.down_mps), (0.0, 0.0));
+        assert_eq!(plan.foreground_fraction, 0.0);
+        assert_eq!(plan.nearest_foreground_m, None);
+
+        // After a reset the planner ramps up from hover again.
+        planner.reset();
+        let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+        assert!(close(plan.command.forward_mps, 0.1, 1e-6), "{plan:?}");
+    }
+}
+
+#[test]
+fn uncertainty_makes_the_planner_more_cautious() {
+    let depth = Array2::from_elem((48, 64), 1.5);
+    // Z_F = 1.25 m, one sigma of caution: 1.5 − 0.1 is beyond it, 1.5 − 0.5 is not.
+    let sure = plan_depth(&depth_map(depth.clone(), 0.1));
+    assert_eq!(sure.foreground_fraction, 0.0);
+    let unsure = plan_depth(&depth_map(depth.clone(), 0.5));
+    assert_eq!(unsure.foreground_fraction, 1.0);
+    assert_eq!(unsure.nearest_foreground_m, Some(1.0));
+    // A blocked centre keeps a quarter of the cruise speed.
+    assert!(close(unsure.target.forward_mps, 0.125, 1e-6), "{unsure:?}");
+
+    let config = PlannerConfig {
+        caution_sigmas: 0.0,
+        ..PlannerConfig::default()
+    };
+    let mut trusting = Planner::new(config, intrinsics()).unwrap();
+    let plan = trusting
+        .plan(PlannerInput::Depth(&depth_map(depth, 0.5)), 0.05)
+        .unwrap();
+    assert_eq!(plan.foreground_fraction, 0.0);
+}
+
+#[test]
+fn specks_are_ignored() {
+    let mut depth = open_scene();
+    // 4 px of 3072 is below the 0.2 % speck threshold.
+    depth.slice_mut(s![20..22, 5..7]).fill(0.5);
+    let plan = plan_depth(&depth_map(depth, 0.0));
+    assert!(plan.foreground_fraction > 0.0);
+    assert_eq!((plan.target.right_mps, plan.target.down_mps), (0.0, 0.0));
+}
+
+#[test]
+fn config_errors_name_the_key_and_its_range() {
+    type Edit = fn(&mut PlannerConfig);
+    let cases: [(&str, Edit); 13] = [
+        ("forward_speed_mps", |c| c.forward_speed_mps = f64::NAN),
+        ("foreground_depth_m", |c| c.foreground_depth_m = 0.0),
+        ("caution_sigmas", |c| c.caution_sigmas = -1.0),
+        ("min_range_m", |c| c.min_range_m = 2.0),
+        ("repulsive_gain_m2", |c| c.repulsive_gain_m2 = f64::INFINITY),
+        ("free_space_gain", |c| c.free_space_gain = -0.1),
+        ("max_lateral_mps", |c| c.max_lateral_mps = 0.0),
+        ("max_vertical_mps", |c| c.max_vertical_mps = 11.0),
+        ("max_accel_mps2", |c| c.max_accel_mps2 = 0.0),
+        ("smoothing_time_s", |c| c.smoothing_time_s = -0.1),
+        ("min_foreground_fraction", |c| {
+            c.min_foreground_fraction = 1.0
+        }),
+        ("central_window_fraction", |c| {
+            c.central_window_fraction = 0.0
+        }),
+        ("blocked_speed_fraction", |c| c.blocked_speed_fraction = 1.5),
+    ];
+    for (key, edit) in cases {
+        let mut config = PlannerConfig::default();
+        edit(&mut config);
+        let err = config.validate().unwrap_err();
+        assert!(
+            matches!(&err, PlannerError::InvalidParameter { name, .. } if *name == key),
+            "{key}: {err}"
+        );
+        assert!(err.to_string().contains("must be in"), "{err}");
+    }
+    let err = PlannerConfig {
+        min_foreground_fraction: 1.0,
+        ..PlannerConfig::default()
+    }
+    .validate()
+    .unwrap_err();
+    assert!(err.to_string().contains("[0, 1), got 1"), "{err}");
+    assert_eq!(PlannerConfig::default().validate(), Ok(()));
+}
+
+#[test]
+fn config_files_fill_defaults_and_reject_unknown_keys() {
+    let config: PlannerConfig = serde_json::from_str(r#"{"forward_speed_mps": 1.5}"#).unwrap();
+    assert_eq!(config.forward_speed_mps, 1.5);
+    assert_eq!(
+        config.max_accel_mps2,
+        PlannerConfig::default().max_accel_mps2
+    );
+    let err = serde_json::from_str::<PlannerConfig>(r#"{"max_speed": 1.0}"#).unwrap_err();
+    assert!(err.to_string().contains("max_speed"), "{err}");
+}
+
+#[test]
+fn inputs_of_the_wrong_size_and_bad_time_steps_are_errors() {
+    let mut planner = planner();
+    let err = planner
+        .plan(PlannerInput::Depth(&DepthMap::zeros(10, 10)), 0.05)
+        .unwrap_err();
+    assert_eq!(
+        err,
+        PlannerError::SizeMismatch {
+            what: "depth_m",
+            expected: (48, 64),
+            got: (10, 10),
+        }
+    );
+    assert!(err.to_string().contains("scaled_to"), "{err}");
+    let mut map = DepthMap::zeros(48, 64);
+    map.sigma_m = Array2::zeros((48, 63));
+    let err = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            PlannerError::SizeMismatch {
+                what: "sigma_m",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let mask = Array2::from_elem((64, 48), false);
+    let err = planner
+        .plan(PlannerInput::Foreground(mask.view()), 0.05)
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            PlannerError::SizeMismatch {
+                what: "foreground",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    for dt_s in [0.0, -0.05, f32::NAN, f32::INFINITY] {
+        let err = planner
+            .plan(PlannerInput::Depth(&DepthMap::zeros(48, 64)), dt_s)
+            .unwrap_err();
+        assert!(err.to_string().contains("dt_s"), "{err}");
+    }
+}
+
+fn plan_mask(config: PlannerConfig, mask: &Array2<bool>) -> Plan {
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    planner
+        .plan(PlannerInput::Foreground(mask.view()), 0.05)
+        .unwrap()
+}
+
+#[test]
+fn foreground_mode_steers_toward_free_space_on_the_right() {
+    let mut mask = Array2::from_elem((48, 64), false);
+    mask.slice_mut(s![.., ..40]).fill(true);
+    let config = PlannerConfig {
+        free_space_gain: 5.0,
+        ..PlannerConfig::default()
+    };
+    let plan = plan_mask(config, &mask);
+    // Free columns 40..64 have their centroid at 51.5: slope 0.2, times gain 5 and 0.5 m/s.
+    assert!(close(plan.target.right_mps, 0.5, 1e-6), "{plan:?}");
+    assert!(plan.target.down_mps.abs() < 1e-9, "{plan:?}");
+    // 21 of the central window's 26 columns are blocked.
+    let forward = 0.5 * (1.0 - 0.75 * 21.0 / 26.0);
+    assert!(close(plan.target.forward_mps, forward, 1e-6), "{plan:?}");
+    assert!(plan.command.right_mps > 0.0);
+    assert_eq!(plan.nearest_foreground_m, None);
+}
+
+#[test]
+fn foreground_mode_picks_the_largest_free_region() {
+    let mut mask = Array2::from_elem((48, 64), false);
+    // A pole over columns 30..38 leaves 30 free columns on the left, 26 on the right.
+    mask.slice_mut(s![.., 30..38]).fill(true);
+    let plan = plan_mask(PlannerConfig::default(), &mask);
+    // Left centroid at column 14.5: slope −0.17, times gain 10 and 0.5 m/s.
+    assert!(close(plan.target.right_mps, -0.85, 1e-6), "{plan:?}");
+}
+
+#[test]
+fn foreground_mode_flies_on_when_the_centre_is_clear_and_slows_when_all_is_blocked() {
+    let mut mask = Array2::from_elem((48, 64), false);
+    // Foreground outside the central window (columns 19..45) is no reason to dodge.
+    mask.slice_mut(s![.., ..8]).fill(true);
+    let plan = plan_mask(PlannerConfig::default(), &mask);
+    assert_eq!(
+        plan.target,
+        VelocityCommand {
+            forward_mps: 0.5,
+            right_mps: 0.0,
+            down_mps: 0.0
+        }
+    );
+    let plan = plan_mask(PlannerConfig::default(), &Array2::from_elem((48, 64), true));
+    assert!(close(plan.target.forward_mps, 0.125, 1e-6), "{plan:?}");
+    assert_eq!((plan.target.right_mps, plan.target.down_mps), (0.0, 0.0));
+}
