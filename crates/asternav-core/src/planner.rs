@@ -487,7 +487,7 @@ impl Planner {
             }
             PlannerInput::Foreground(mask) => {
                 self.check_size("foreground", mask.dim())?;
-                self.foreground_scene(mask)
+                self.foreground_scene(&mask)
             }
         };
         let target = self.target(&scene);
@@ -562,7 +562,7 @@ impl Planner {
         scene
     }
 
-    fn foreground_scene(&mut self, mask: ArrayView2<'_, bool>) -> Scene {
+    fn foreground_scene(&mut self, mask: &ArrayView2<'_, bool>) -> Scene {
         let mut foreground_pixels = 0;
         let mut central_pixels = 0;
         for ((row, column), &foreground) in mask.indexed_iter() {
@@ -578,17 +578,15 @@ impl Planner {
             nearest_m: None,
         };
         // PeAR steers only when the way ahead is blocked.
-        if self.central_fraction(central_pixels) >= self.config.min_foreground_fraction
-            && central_pixels > 0
-        {
-            if let Some((row, column)) = self.largest_free_centroid(mask) {
-                let gain = self.config.free_space_gain;
-                let intrinsics = &self.intrinsics;
-                scene.dodge = [
-                    gain * (column - intrinsics.cx_px) / intrinsics.fx_px,
-                    gain * (row - intrinsics.cy_px) / intrinsics.fy_px,
-                ];
-            }
+        let blocked = central_pixels > 0
+            && self.central_fraction(central_pixels) >= self.config.min_foreground_fraction;
+        if blocked && let Some((row, column)) = self.largest_free_centroid(mask) {
+            let gain = self.config.free_space_gain;
+            let intrinsics = &self.intrinsics;
+            scene.dodge = [
+                gain * (column - intrinsics.cx_px) / intrinsics.fx_px,
+                gain * (row - intrinsics.cy_px) / intrinsics.fy_px,
+            ];
         }
         scene
     }
@@ -596,7 +594,7 @@ impl Planner {
     /// The (row, column) centroid of the largest 4-connected background region, or `None`
     /// when the whole frame is foreground. Ties go to the region found first in raster
     /// order.
-    fn largest_free_centroid(&mut self, mask: ArrayView2<'_, bool>) -> Option<(f64, f64)> {
+    fn largest_free_centroid(&mut self, mask: &ArrayView2<'_, bool>) -> Option<(f64, f64)> {
         let (height, width) = mask.dim();
         self.labels.clear();
         self.labels.resize(height * width, 0);

@@ -309,29 +309,101 @@ fn specks_are_ignored() {
 
 #[test]
 fn config_errors_name_the_key_and_its_range() {
-    type Edit = fn(&mut PlannerConfig);
-    let cases: [(&str, Edit); 13] = [
-        ("forward_speed_mps", |c| c.forward_speed_mps = f64::NAN),
-        ("foreground_depth_m", |c| c.foreground_depth_m = 0.0),
-        ("caution_sigmas", |c| c.caution_sigmas = -1.0),
-        ("min_range_m", |c| c.min_range_m = 2.0),
-        ("repulsive_gain_m2", |c| c.repulsive_gain_m2 = f64::INFINITY),
-        ("free_space_gain", |c| c.free_space_gain = -0.1),
-        ("max_lateral_mps", |c| c.max_lateral_mps = 0.0),
-        ("max_vertical_mps", |c| c.max_vertical_mps = 11.0),
-        ("max_accel_mps2", |c| c.max_accel_mps2 = 0.0),
-        ("smoothing_time_s", |c| c.smoothing_time_s = -0.1),
-        ("min_foreground_fraction", |c| {
-            c.min_foreground_fraction = 1.0
-        }),
-        ("central_window_fraction", |c| {
-            c.central_window_fraction = 0.0
-        }),
-        ("blocked_speed_fraction", |c| c.blocked_speed_fraction = 1.5),
+    let d = PlannerConfig::default;
+    let cases = [
+        (
+            "forward_speed_mps",
+            PlannerConfig {
+                forward_speed_mps: f64::NAN,
+                ..d()
+            },
+        ),
+        (
+            "foreground_depth_m",
+            PlannerConfig {
+                foreground_depth_m: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "caution_sigmas",
+            PlannerConfig {
+                caution_sigmas: -1.0,
+                ..d()
+            },
+        ),
+        (
+            "min_range_m",
+            PlannerConfig {
+                min_range_m: 2.0,
+                ..d()
+            },
+        ),
+        (
+            "repulsive_gain_m2",
+            PlannerConfig {
+                repulsive_gain_m2: f64::INFINITY,
+                ..d()
+            },
+        ),
+        (
+            "free_space_gain",
+            PlannerConfig {
+                free_space_gain: -0.1,
+                ..d()
+            },
+        ),
+        (
+            "max_lateral_mps",
+            PlannerConfig {
+                max_lateral_mps: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "max_vertical_mps",
+            PlannerConfig {
+                max_vertical_mps: 11.0,
+                ..d()
+            },
+        ),
+        (
+            "max_accel_mps2",
+            PlannerConfig {
+                max_accel_mps2: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "smoothing_time_s",
+            PlannerConfig {
+                smoothing_time_s: -0.1,
+                ..d()
+            },
+        ),
+        (
+            "min_foreground_fraction",
+            PlannerConfig {
+                min_foreground_fraction: 1.0,
+                ..d()
+            },
+        ),
+        (
+            "central_window_fraction",
+            PlannerConfig {
+                central_window_fraction: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "blocked_speed_fraction",
+            PlannerConfig {
+                blocked_speed_fraction: 1.5,
+                ..d()
+            },
+        ),
     ];
-    for (key, edit) in cases {
-        let mut config = PlannerConfig::default();
-        edit(&mut config);
+    for (key, config) in cases {
         let err = config.validate().unwrap_err();
         assert!(
             matches!(&err, PlannerError::InvalidParameter { name, .. } if *name == key),
