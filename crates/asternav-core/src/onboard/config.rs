@@ -495,6 +495,15 @@ mod tests {
     }
 
     #[test]
+    fn the_documented_config_file_states_the_defaults() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/onboard.toml");
+        let config = OnboardConfig::load(&file).unwrap();
+        let mut expected = OnboardConfig::default();
+        expected.perception.model = file.parent().unwrap().join("../models/asternet-lite.onnx");
+        assert_eq!(config, expected, "config/onboard.toml and the code's defaults disagree");
+    }
+
+    #[test]
     fn unknown_keys_and_wrong_types_are_named() {
         let err = OnboardConfig::parse("[control]\nrate_hx = 20\n").unwrap_err().to_string();
         assert!(err.contains("rate_hx"), "{err}");

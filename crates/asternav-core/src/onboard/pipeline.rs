@@ -195,7 +195,7 @@ impl Runtime {
         let intrinsics = Intrinsics::from_camera(&camera_model);
         let horizontal_fov_rad = 2.0 * (intrinsics.width_px as f64 / (2.0 * intrinsics.fx_px)).atan();
         let planner = Planner::new(config.planner.clone(), intrinsics)?;
-        let backend = DepthBackend::open(&config.perception, &bank, f64::from(config.planner.foreground_depth_m))?;
+        let backend = DepthBackend::open(&config.perception, &bank, config.planner.foreground_depth_m)?;
         let backend_name = backend.name();
         tracing::info!(backend = backend_name, width, height, "perception ready");
 
