@@ -11,6 +11,7 @@
 //!   phase correlation.
 //! - [`depth`] owns [`depth::DepthEstimate`], the per-pixel depth and confidence that
 //!   every perception path produces.
+//! - `onboard` (feature `onboard`) owns the drone's runtime loop and its MAVLink link.
 //!
 //! Python reaches this crate only through the thin `asternav-py` bindings.
 
@@ -19,6 +20,8 @@ pub mod classic;
 pub mod depth;
 pub mod error;
 pub mod image_io;
+#[cfg(feature = "onboard")]
+pub mod onboard;
 pub mod optics;
 pub mod synth;
 
