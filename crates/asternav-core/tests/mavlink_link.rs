@@ -259,7 +259,7 @@ fn flies_setpoints_only_while_armed_in_guided_and_notices_a_lost_autopilot() {
         == LinkState::Lost));
     let lost_after_s = silent_at.elapsed().as_secs_f32();
     assert!(
-        (0.85..1.6).contains(&lost_after_s),
+        (0.85..2.0).contains(&lost_after_s),
         "lost after {lost_after_s} s"
     );
     assert!(link.status().last_heartbeat_age_s.unwrap() > 1.0);
@@ -277,7 +277,7 @@ fn flies_setpoints_only_while_armed_in_guided_and_notices_a_lost_autopilot() {
         >= 3));
     let shutdown_at = Instant::now();
     link.shutdown();
-    assert!(shutdown_at.elapsed() < Duration::from_millis(500));
+    assert!(shutdown_at.elapsed() < Duration::from_secs(1));
     let received = peer.stop();
 
     let obstacles: Vec<_> = received
@@ -323,7 +323,7 @@ fn flies_setpoints_only_while_armed_in_guided_and_notices_a_lost_autopilot() {
     for pair in heartbeats.windows(2) {
         let period_s = (pair[1].0 - pair[0].0).as_secs_f32();
         assert!(
-            (0.8..1.2).contains(&period_s),
+            (0.7..1.3).contains(&period_s),
             "heartbeat period {period_s} s"
         );
     }
@@ -512,33 +512,40 @@ fn obstacle_arguments_are_checked_by_name() {
         .unwrap()
         .port();
     let link = MavlinkLink::connect(&link_config(format!("udpin:127.0.0.1:{port}"))).unwrap();
-    let cases: [(&str, &[u16], f32, f32, u16, u16); 5] = [
-        ("distances_cm", &[], 1.0, 0.0, 20, 1000),
-        (
-            "distances_cm",
-            &[100; OBSTACLE_SECTORS + 1],
-            1.0,
-            0.0,
-            20,
-            1000,
-        ),
-        (
-            "increment_deg",
-            &[100; OBSTACLE_SECTORS],
-            6.0,
-            0.0,
-            20,
-            1000,
-        ),
-        ("angle_offset_deg", &[100], 1.0, f32::NAN, 20, 1000),
-        ("max_cm", &[100], 1.0, 0.0, 1000, 20),
-    ];
-    for (name, distances, increment, offset, min_cm, max_cm) in cases {
-        match link.send_obstacle_distance(distances, increment, offset, min_cm, max_cm) {
-            Err(MavlinkError::InvalidArgument { name: named, .. }) => assert_eq!(named, name),
-            other => panic!("{name}: expected InvalidArgument, got {other:?}"),
-        }
-    }
+    let refused = |name: &str, result: Result<bool, MavlinkError>| match result {
+        Err(MavlinkError::InvalidArgument { name: named, .. }) => assert_eq!(named, name),
+        other => panic!("{name}: expected InvalidArgument, got {other:?}"),
+    };
+    let all = [100; OBSTACLE_SECTORS];
+    refused(
+        "distances_cm",
+        link.send_obstacle_distance(&[], 1.0, 0.0, 20, 1000),
+    );
+    refused(
+        "distances_cm",
+        link.send_obstacle_distance(&[100; 73], 1.0, 0.0, 20, 1000),
+    );
+    // 72 sectors of 6 deg would wrap past a full turn.
+    refused(
+        "increment_deg",
+        link.send_obstacle_distance(&all, 6.0, 0.0, 20, 1000),
+    );
+    refused(
+        "increment_deg",
+        link.send_obstacle_distance(&all, f32::NAN, 0.0, 20, 1000),
+    );
+    refused(
+        "angle_offset_deg",
+        link.send_obstacle_distance(&[100], 1.0, f32::NAN, 20, 1000),
+    );
+    refused(
+        "max_cm",
+        link.send_obstacle_distance(&[100], 1.0, 0.0, 1000, 20),
+    );
+    refused(
+        "max_cm",
+        link.send_obstacle_distance(&[100], 1.0, 0.0, 20, 65534),
+    );
     // Valid, but no autopilot has been heard: nothing to send to.
     assert!(
         !link

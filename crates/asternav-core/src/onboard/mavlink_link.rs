@@ -500,7 +500,7 @@ impl MavlinkLink {
         link.spawn("receiver", move || receive_loop(&connection, &shared, mode))?;
         let (connection, shared) = (Arc::clone(&link.connection), Arc::clone(&link.shared));
         link.spawn("heartbeat", move || {
-            heartbeat_loop(&connection, &shared, header)
+            heartbeat_loop(&connection, &shared, header);
         })?;
         Ok(link)
     }
@@ -805,8 +805,10 @@ fn receive_loop(connection: &Connection, shared: &Shared, mode: ReadMode) {
 ///
 /// # Errors
 /// [`MavlinkError::InvalidArgument`] for an empty map or `hfov_rad` outside (0, π).
+// ndarray views are borrowed handles that ndarray's own API passes by value.
+#[allow(clippy::needless_pass_by_value)]
 pub fn obstacle_sectors(
-    depth_m: ArrayView2<f32>,
+    depth_m: ArrayView2<'_, f32>,
     hfov_rad: f32,
     out_cm: &mut [u16; OBSTACLE_SECTORS],
 ) -> Result<(f32, f32), MavlinkError> {
