@@ -15,7 +15,6 @@
 //!   and unpacked) into linear intensity.
 //! - [`planner`] owns the potential-field planner (paper §IV) that turns depth or a
 //!   foreground mask into a body-frame velocity command.
-//!
 //! - [`onboard`] (the `onboard` feature) owns the runtime that flies: camera → ONNX
 //!   inference → planner → MAVLink, with Zenoh telemetry.
 //!

@@ -56,7 +56,8 @@ struct Args {
 }
 
 fn init_logging(level: &str) {
-    let filter = std::env::var("ASTERNAV_LOG").unwrap_or_else(|_| level.to_owned());
+    // Zenoh's own info lines (session ids, gossip notes) are for Zenoh's developers.
+    let filter = std::env::var("ASTERNAV_LOG").unwrap_or_else(|_| format!("{level},zenoh=error"));
     let filter = tracing_subscriber::EnvFilter::try_new(&filter)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     // journald stamps each line itself and shows no colours.

@@ -463,8 +463,10 @@ impl InferenceStage {
                     DepthBackend::Asternet(_) => self.depth.depth_m.view(),
                     DepthBackend::Dog(dog) => dog.depth_m().view(),
                 };
-                let (increment, offset) = obstacle_sectors(depth, hfov_rad, &mut message.obstacle_cm);
-                message.obstacle_geometry_deg = (increment, offset);
+                match obstacle_sectors(depth, hfov_rad, &mut message.obstacle_cm) {
+                    Ok(geometry) => message.obstacle_geometry_deg = geometry,
+                    Err(e) => tracing::debug!("OBSTACLE_DISTANCE sectors: {e}"),
+                }
             }
             self.plans.publish();
             self.control.unpark();
@@ -536,6 +538,7 @@ impl ControlStage {
             send_errors: 0,
         };
         let mut next_tick = Instant::now() + period;
+        let mut last_decision = Instant::now();
         let mut holding: Option<Failsafe> = Some(Failsafe::CameraLost);
         let mut last_stats = Instant::now();
         while self.running.load(Ordering::Acquire) {
@@ -547,14 +550,14 @@ impl ControlStage {
             let fresh = self.plans.update();
             let plan = *self.plans.output_buffer();
             let now = Instant::now();
-            if now >= next_tick {
-                book.ticks += 1;
-                if now - next_tick > period / 2 {
-                    book.missed += 1;
-                }
+            book.ticks += 1;
+            // Every decision sends a setpoint; a gap of more than 1.5 periods is a missed tick.
+            if now - last_decision > period.mul_f32(1.5) {
+                book.missed += 1;
             }
+            last_decision = now;
             // A fresh plan stands in for this tick; the next one is a period later.
-            next_tick = if fresh || now >= next_tick + period { now + period } else { next_tick.max(now) + period };
+            next_tick = now + period;
             if fresh {
                 book.inference.record(plan.inference_ms);
                 book.planner.record(plan.planner_ms);
@@ -633,7 +636,7 @@ impl ControlStage {
         self.state.publish();
     }
 
-    fn publish_stats(&mut self, book: &mut ControlBook) {
+    fn publish_stats(&mut self, book: &mut ControlBook) -> StatsReport {
         let captured = self.health.frames.load(Ordering::Relaxed);
         let inferred = self.inferred.load(Ordering::Relaxed);
         let elapsed = book.period_start.elapsed().as_secs_f32().max(1e-3);
@@ -664,6 +667,7 @@ impl ControlStage {
         if let Ok(mut latest) = self.latest_stats.try_lock() {
             *latest = report;
         }
+        report
     }
 
     /// Zero velocity first (three times, a tick apart, so that one lost datagram does not
@@ -674,8 +678,7 @@ impl ControlStage {
             std::thread::sleep(Duration::from_millis(20));
         }
         tracing::info!("sent zero velocity; stopping");
-        self.publish_stats(book);
-        let last = *self.stats.input_buffer_mut();
+        let last = self.publish_stats(book);
         if let Ok(mut latest) = self.latest_stats.lock() {
             *latest = last;
         }

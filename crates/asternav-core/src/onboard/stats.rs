@@ -93,7 +93,7 @@ pub struct Rates {
     pub capture: f32,
     /// Frames through the backend.
     pub inference: f32,
-    /// Setpoint ticks.
+    /// Setpoint decisions.
     pub control: f32,
 }
 
@@ -108,9 +108,10 @@ pub struct StatsReport {
     pub frames_inferred: u64,
     /// Frames overwritten before inference took them (stale frames skipped).
     pub frames_dropped: u64,
-    /// Setpoint ticks run.
+    /// Setpoint decisions (each sends one setpoint when the autopilot accepts them): one per
+    /// fresh plan, and one per tick while perception is late.
     pub control_ticks: u64,
-    /// Ticks that ran more than half a period late.
+    /// Gaps between setpoint decisions longer than 1.5 tick periods.
     pub missed_ticks: u64,
     /// Rates over the last period.
     pub rates_hz: Rates,

@@ -27,8 +27,8 @@ impl SyntheticCamera {
     pub fn new(bank: Arc<PsfBank>, seed: u64, rate_hz: f64) -> Result<Self, CameraError> {
         let (_, height, width) = bank.images.dim();
         let config = SynthConfig {
-            width_px: width,
-            height_px: height,
+            width_px: Some(width as u32),
+            height_px: Some(height as u32),
             ..SynthConfig::default()
         };
         let generator = Generator::new(bank, &config).map_err(|e| CameraError::Open {
