@@ -11,8 +11,8 @@ use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
 use asternav_core::onboard::mavlink_link::{
-    CopterMode, LinkState, MavlinkConfig, MavlinkError, MavlinkLink,
-    OBSTACLE_SECTORS, OBSTACLE_UNKNOWN_CM, obstacle_sectors,
+    CopterMode, LinkState, MavlinkConfig, MavlinkError, MavlinkLink, OBSTACLE_SECTORS,
+    OBSTACLE_UNKNOWN_CM, obstacle_sectors,
 };
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{Connectable, MavConnection, MavHeader, MessageData, UdpConfig, UdpMode};

@@ -2,6 +2,8 @@
 //! which ONNX Runtime in Python matched at export), and its refusals: a missing library,
 //! model or provider, and a model made for another camera.
 #![cfg(feature = "onboard")]
+// Test helpers panic on setup failures by design.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 
@@ -22,8 +24,17 @@ fn read_npy_f32(path: &Path) -> Array4<f32> {
     assert_eq!(&bytes[..6], b"\x93NUMPY", "{}", path.display());
     let header_len = usize::from(u16::from_le_bytes([bytes[8], bytes[9]]));
     let header = std::str::from_utf8(&bytes[10..10 + header_len]).unwrap();
-    assert!(header.contains("'descr': '<f4'") && header.contains("'fortran_order': False"), "{header}");
-    let shape_text = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap();
+    assert!(
+        header.contains("'descr': '<f4'") && header.contains("'fortran_order': False"),
+        "{header}"
+    );
+    let shape_text = header
+        .split("'shape': (")
+        .nth(1)
+        .unwrap()
+        .split(')')
+        .next()
+        .unwrap();
     let shape: Vec<usize> = shape_text
         .split(',')
         .filter(|t| !t.trim().is_empty())
@@ -61,7 +72,9 @@ fn rust_inference_matches_the_export_reference() {
     let (_, _, height, width) = images.dim();
     let mut out = DepthMap::zeros(height, width);
     for k in 0..images.dim().0 {
-        model.estimate(images.slice(s![k, 0, .., ..]), &mut out).unwrap();
+        model
+            .estimate(&images.slice(s![k, 0, .., ..]), &mut out)
+            .unwrap();
         let depth_error = out
             .depth_m
             .iter()
@@ -75,11 +88,17 @@ fn rust_inference_matches_the_export_reference() {
             .zip(log_variances.slice(s![k, 0, .., ..]).iter())
             .map(|(sigma, lv)| (2.0 * sigma.ln() - lv).abs())
             .fold(0.0_f32, f32::max);
-        assert!(depth_error <= 1e-4, "frame {k}: depth differs by {depth_error} m");
-        assert!(log_variance_error <= 1e-3, "frame {k}: log variance differs by {log_variance_error}");
+        assert!(
+            depth_error <= 1e-4,
+            "frame {k}: depth differs by {depth_error} m"
+        );
+        assert!(
+            log_variance_error <= 1e-3,
+            "frame {k}: log variance differs by {log_variance_error}"
+        );
     }
     let wrong = ndarray::Array2::<f32>::zeros((height, width + 1));
-    let err = model.estimate(wrong.view(), &mut out).unwrap_err();
+    let err = model.estimate(&wrong.view(), &mut out).unwrap_err();
     assert!(matches!(err, InferenceError::FrameSize { .. }), "{err}");
 }
 
@@ -89,12 +108,16 @@ fn a_model_for_another_camera_is_refused() {
     let spec = open_bank.manifest.spec.as_mut().unwrap();
     spec.aperture = Aperture::from_spec("open", spec.camera.lens.f_number).unwrap();
     let facts = CameraFacts::of(&open_bank);
-    let err = OnnxDepth::open(&shipped_model(), &facts).unwrap_err().to_string();
+    let err = OnnxDepth::open(&shipped_model(), &facts)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("coded aperture, the camera has open"), "{err}");
 
     let mut other_bank = CameraFacts::of(&default_bank());
     other_bank.bank_sha256 = "0".repeat(64);
-    let err = OnnxDepth::open(&shipped_model(), &other_bank).unwrap_err().to_string();
+    let err = OnnxDepth::open(&shipped_model(), &other_bank)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("bank_sha256"), "{err}");
     let lenient = PerceptionConfig {
         require_bank_match: false,
@@ -104,7 +127,9 @@ fn a_model_for_another_camera_is_refused() {
 
     let mut smaller = CameraFacts::of(&default_bank());
     smaller.width_px = 320;
-    let err = OnnxDepth::open(&shipped_model(), &smaller).unwrap_err().to_string();
+    let err = OnnxDepth::open(&shipped_model(), &smaller)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("384x288") && err.contains("320x288"), "{err}");
 }
 
@@ -115,13 +140,21 @@ fn missing_files_and_providers_get_clear_errors() {
         model: repo().join("models/nope.onnx"),
         ..shipped_model()
     };
-    let err = OnnxDepth::open(&missing_model, &facts).unwrap_err().to_string();
-    assert!(err.contains("nope.onnx") && err.contains("no such file"), "{err}");
+    let err = OnnxDepth::open(&missing_model, &facts)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("nope.onnx") && err.contains("no such file"),
+        "{err}"
+    );
 
     let err = find_onnxruntime(Some(Path::new("/nonexistent/libonnxruntime.so")))
         .unwrap_err()
         .to_string();
-    assert!(err.contains("/nonexistent/libonnxruntime.so") && err.contains("does not exist"), "{err}");
+    assert!(
+        err.contains("/nonexistent/libonnxruntime.so") && err.contains("does not exist"),
+        "{err}"
+    );
 
     let not_a_model = tempfile::NamedTempFile::new().unwrap();
     std::fs::write(not_a_model.path(), b"not an onnx file").unwrap();
@@ -138,5 +171,14 @@ fn missing_files_and_providers_get_clear_errors() {
         ..shipped_model()
     };
     let err = OnnxDepth::open(&cuda, &facts).unwrap_err();
-    assert!(matches!(err, InferenceError::Provider { provider: "cuda", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            InferenceError::Provider {
+                provider: "cuda",
+                ..
+            }
+        ),
+        "{err}"
+    );
 }

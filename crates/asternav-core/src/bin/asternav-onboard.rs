@@ -87,7 +87,8 @@ fn sd_notify(state: &str) {
         Some(name) => SocketAddr::from_abstract_name(name.as_bytes()),
         None => SocketAddr::from_pathname(&target),
     };
-    let sent = UnixDatagram::unbound().and_then(|socket| socket.send_to_addr(state.as_bytes(), &address?));
+    let sent =
+        UnixDatagram::unbound().and_then(|socket| socket.send_to_addr(state.as_bytes(), &address?));
     if let Err(e) = sent {
         tracing::warn!("sd_notify {state:?} to {target}: {e}");
     }
@@ -109,7 +110,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     })?;
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, stop.clone()).context("installing the signal handlers")?;
+        signal_hook::flag::register(signal, stop.clone())
+            .context("installing the signal handlers")?;
     }
     let runtime = Runtime::start(&config)?;
     tracing::info!(
@@ -124,7 +126,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     sd_notify("READY=1");
     let started = Instant::now();
-    let deadline = args.duration.map(|s| started + Duration::from_secs_f64(s.max(0.0)));
+    let deadline = args
+        .duration
+        .map(|s| started + Duration::from_secs_f64(s.max(0.0)));
     let watchdog = watchdog_period();
     let mut last_watchdog = Instant::now();
     let mut stuck = false;

@@ -416,10 +416,34 @@ impl OnboardConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let camera = &self.camera;
         check_range("camera.rate_hz", camera.rate_hz, 0.1, 1000.0, "Hz")?;
-        check_range("camera.stall_timeout_s", camera.stall_timeout_s, 0.01, 60.0, "s")?;
-        check_range("camera.reopen_after_s", camera.reopen_after_s, camera.stall_timeout_s, 600.0, "s (and at least camera.stall_timeout_s)")?;
-        check_range("camera.reopen_backoff_initial_s", camera.reopen_backoff_initial_s, 0.01, 60.0, "s")?;
-        check_range("camera.reopen_backoff_max_s", camera.reopen_backoff_max_s, camera.reopen_backoff_initial_s, 600.0, "s (and at least the initial backoff)")?;
+        check_range(
+            "camera.stall_timeout_s",
+            camera.stall_timeout_s,
+            0.01,
+            60.0,
+            "s",
+        )?;
+        check_range(
+            "camera.reopen_after_s",
+            camera.reopen_after_s,
+            camera.stall_timeout_s,
+            600.0,
+            "s (and at least camera.stall_timeout_s)",
+        )?;
+        check_range(
+            "camera.reopen_backoff_initial_s",
+            camera.reopen_backoff_initial_s,
+            0.01,
+            60.0,
+            "s",
+        )?;
+        check_range(
+            "camera.reopen_backoff_max_s",
+            camera.reopen_backoff_max_s,
+            camera.reopen_backoff_initial_s,
+            600.0,
+            "s (and at least the initial backoff)",
+        )?;
         if camera.v4l2_fourcc.len() != 4 || !camera.v4l2_fourcc.is_ascii() {
             return Err(ConfigError::invalid(
                 "camera.v4l2_fourcc",
@@ -428,17 +452,50 @@ impl OnboardConfig {
         }
         if let CameraSource::Zenoh(key) = &camera.source {
             zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| {
-                ConfigError::invalid("camera.source", format!("bad Zenoh key expression {key:?}: {e}"))
+                ConfigError::invalid(
+                    "camera.source",
+                    format!("bad Zenoh key expression {key:?}: {e}"),
+                )
             })?;
         }
         let control = &self.control;
         check_range("control.rate_hz", control.rate_hz, 10.0, 100.0, "Hz")?;
-        check_range("control.perception_timeout_s", control.perception_timeout_s, 0.01, 10.0, "s")?;
-        check_range("control.min_valid_fraction", f64::from(control.min_valid_fraction), 0.0, 1.0, "")?;
+        check_range(
+            "control.perception_timeout_s",
+            control.perception_timeout_s,
+            0.01,
+            10.0,
+            "s",
+        )?;
+        check_range(
+            "control.min_valid_fraction",
+            f64::from(control.min_valid_fraction),
+            0.0,
+            1.0,
+            "",
+        )?;
         let telemetry = &self.telemetry;
-        check_range("telemetry.depth_rate_hz", telemetry.depth_rate_hz, 0.1, 30.0, "Hz")?;
-        check_range("telemetry.stats_rate_hz", telemetry.stats_rate_hz, 0.1, 10.0, "Hz")?;
-        check_range("telemetry.depth_downsample", f64::from(telemetry.depth_downsample), 1.0, 64.0, "")?;
+        check_range(
+            "telemetry.depth_rate_hz",
+            telemetry.depth_rate_hz,
+            0.1,
+            30.0,
+            "Hz",
+        )?;
+        check_range(
+            "telemetry.stats_rate_hz",
+            telemetry.stats_rate_hz,
+            0.1,
+            10.0,
+            "Hz",
+        )?;
+        check_range(
+            "telemetry.depth_downsample",
+            f64::from(telemetry.depth_downsample),
+            1.0,
+            64.0,
+            "",
+        )?;
         let prefix = telemetry.prefix.as_str();
         if prefix.is_empty()
             || prefix.ends_with('/')
@@ -450,7 +507,10 @@ impl OnboardConfig {
                 format!("{prefix:?} is not a plain Zenoh key (no wildcards, no trailing slash)"),
             ));
         }
-        for (key, endpoints) in [("telemetry.connect", &telemetry.connect), ("telemetry.listen", &telemetry.listen)] {
+        for (key, endpoints) in [
+            ("telemetry.connect", &telemetry.connect),
+            ("telemetry.listen", &telemetry.listen),
+        ] {
             if let Some(bad) = endpoints.iter().find(|e| !e.starts_with("tcp/")) {
                 return Err(ConfigError::invalid(
                     key,
@@ -474,7 +534,12 @@ mod tests {
 
     #[test]
     fn camera_sources_parse_and_print_back() {
-        for text in ["synthetic", "replay:/data/run1", "zenoh:sim/camera", "v4l2:/dev/video0"] {
+        for text in [
+            "synthetic",
+            "replay:/data/run1",
+            "zenoh:sim/camera",
+            "v4l2:/dev/video0",
+        ] {
             let source: CameraSource = text.parse().unwrap();
             assert_eq!(source.to_string(), text);
         }
@@ -500,14 +565,21 @@ mod tests {
         let config = OnboardConfig::load(&file).unwrap();
         let mut expected = OnboardConfig::default();
         expected.perception.model = file.parent().unwrap().join("../models/asternet-lite.onnx");
-        assert_eq!(config, expected, "config/onboard.toml and the code's defaults disagree");
+        assert_eq!(
+            config, expected,
+            "config/onboard.toml and the code's defaults disagree"
+        );
     }
 
     #[test]
     fn unknown_keys_and_wrong_types_are_named() {
-        let err = OnboardConfig::parse("[control]\nrate_hx = 20\n").unwrap_err().to_string();
+        let err = OnboardConfig::parse("[control]\nrate_hx = 20\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("rate_hx"), "{err}");
-        let err = OnboardConfig::parse("[camera]\nrate_hz = \"fast\"\n").unwrap_err().to_string();
+        let err = OnboardConfig::parse("[camera]\nrate_hz = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("rate_hz"), "{err}");
     }
 
@@ -517,11 +589,18 @@ mod tests {
             ("[control]\nrate_hz = 5.0", "control.rate_hz"),
             ("[camera]\nstall_timeout_s = -1.0", "camera.stall_timeout_s"),
             ("[telemetry]\nprefix = \"a/*\"", "telemetry.prefix"),
-            ("[telemetry]\nconnect = [\"udp/1.2.3.4:7447\"]", "telemetry.connect"),
+            (
+                "[telemetry]\nconnect = [\"udp/1.2.3.4:7447\"]",
+                "telemetry.connect",
+            ),
             ("[camera]\nv4l2_fourcc = \"Y10\"", "camera.v4l2_fourcc"),
         ];
         for (text, key) in cases {
-            let err = OnboardConfig::parse(text).unwrap().validate().unwrap_err().to_string();
+            let err = OnboardConfig::parse(text)
+                .unwrap()
+                .validate()
+                .unwrap_err()
+                .to_string();
             assert!(err.contains(key), "{text}: {err}");
         }
     }
@@ -530,10 +609,17 @@ mod tests {
     fn relative_paths_resolve_against_the_file_and_overrides_against_the_shell() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("onboard.toml");
-        std::fs::write(&file, "[perception]\nmodel = \"m.onnx\"\n[camera]\nsource = \"replay:frames\"\n").unwrap();
+        std::fs::write(
+            &file,
+            "[perception]\nmodel = \"m.onnx\"\n[camera]\nsource = \"replay:frames\"\n",
+        )
+        .unwrap();
         let mut config = OnboardConfig::load(&file).unwrap();
         assert_eq!(config.perception.model, dir.path().join("m.onnx"));
-        assert_eq!(config.camera.source, CameraSource::Replay(dir.path().join("frames")));
+        assert_eq!(
+            config.camera.source,
+            CameraSource::Replay(dir.path().join("frames"))
+        );
         config
             .apply(Overrides {
                 model: Some(PathBuf::from("other.onnx")),
@@ -545,7 +631,9 @@ mod tests {
         assert_eq!(config.perception.model, PathBuf::from("other.onnx"));
         assert_eq!(config.telemetry.prefix, "drone7");
         assert_eq!(config.telemetry.connect, ["tcp/10.0.0.2:7447"]);
-        let err = OnboardConfig::load(&dir.path().join("missing.toml")).unwrap_err().to_string();
+        let err = OnboardConfig::load(&dir.path().join("missing.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("missing.toml"), "{err}");
     }
 }

@@ -155,7 +155,12 @@ pub fn find_onnxruntime(configured: Option<&Path>) -> Result<PathBuf, InferenceE
         .ok_or_else(|| {
             let looked: Vec<String> = venvs
                 .iter()
-                .map(|v| format!("{}/lib/python3*/site-packages/onnxruntime/capi", v.display()))
+                .map(|v| {
+                    format!(
+                        "{}/lib/python3*/site-packages/onnxruntime/capi",
+                        v.display()
+                    )
+                })
                 .chain(system.iter().map(|s| (*s).to_owned()))
                 .collect();
             InferenceError::Library(format!(
@@ -195,7 +200,9 @@ pub fn load_onnxruntime(path: &Path) -> Result<(), InferenceError> {
         }
     });
     match loaded {
-        Ok(first) if first == &std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf()) => Ok(()),
+        Ok(first) if first == &std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf()) => {
+            Ok(())
+        }
         Ok(first) => Err(InferenceError::Library(format!(
             "{} is already loaded in this process; cannot also load {}",
             first.display(),
@@ -267,8 +274,11 @@ impl ModelMetadata {
             .metadata()
             .map_err(|e| bad(format!("cannot read its metadata: {e}")))?;
         let text = |key: &str| {
-            meta.custom(key)
-                .ok_or_else(|| bad(format!("metadata lacks {key:?} (not an `asternav export` model?)")))
+            meta.custom(key).ok_or_else(|| {
+                bad(format!(
+                    "metadata lacks {key:?} (not an `asternav export` model?)"
+                ))
+            })
         };
         fn number<T: std::str::FromStr>(key: &str, value: &str) -> Result<T, String> {
             value
@@ -334,7 +344,9 @@ impl ModelMetadata {
     }
 }
 
-fn execution_provider(config: &PerceptionConfig) -> Result<ep::ExecutionProviderDispatch, InferenceError> {
+fn execution_provider(
+    config: &PerceptionConfig,
+) -> Result<ep::ExecutionProviderDispatch, InferenceError> {
     let (name, provider, dispatch) = match config.provider {
         Provider::Cpu => {
             let cpu = ep::CPU::default();
@@ -417,14 +429,21 @@ impl OnnxDepth {
             .with_execution_providers([provider])
             .map_err(|e| match config.provider {
                 Provider::Cpu => model_error(e.to_string()),
-                Provider::Cuda => InferenceError::Provider { provider: "cuda", reason: e.to_string() },
-                Provider::Tensorrt => InferenceError::Provider { provider: "tensorrt", reason: e.to_string() },
+                Provider::Cuda => InferenceError::Provider {
+                    provider: "cuda",
+                    reason: e.to_string(),
+                },
+                Provider::Tensorrt => InferenceError::Provider {
+                    provider: "tensorrt",
+                    reason: e.to_string(),
+                },
             })?
             .commit_from_file(&path)
             .map_err(run_error)?;
         let inputs: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
         let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-        if inputs != ["image"] || !outputs.contains(&"depth") || !outputs.contains(&"log_variance") {
+        if inputs != ["image"] || !outputs.contains(&"depth") || !outputs.contains(&"log_variance")
+        {
             return Err(model_error(format!(
                 "takes {inputs:?} and gives {outputs:?}; an AsterNet takes [\"image\"] and gives \
                  \"depth\" and \"log_variance\""
@@ -433,7 +452,10 @@ impl OnnxDepth {
         let metadata = ModelMetadata::read(&session, &path)?;
         metadata
             .check(camera, config.require_bank_match)
-            .map_err(|reason| InferenceError::Mismatch { path: path.clone(), reason })?;
+            .map_err(|reason| InferenceError::Mismatch {
+                path: path.clone(),
+                reason,
+            })?;
         let shape = [1_usize, 1, metadata.input_height, metadata.input_width];
         let allocator = session.allocator();
         let input = Tensor::<f32>::new(allocator, shape).map_err(run_error)?;
@@ -461,10 +483,17 @@ impl OnnxDepth {
     }
 
     /// Infers depth and uncertainty for one frame into `out` (of the model's size).
-    pub fn estimate(&mut self, image: ArrayView2<'_, f32>, out: &mut DepthMap) -> Result<(), InferenceError> {
+    pub fn estimate(
+        &mut self,
+        image: &ArrayView2<'_, f32>,
+        out: &mut DepthMap,
+    ) -> Result<(), InferenceError> {
         let expected = (self.metadata.input_height, self.metadata.input_width);
         if image.dim() != expected {
-            return Err(InferenceError::FrameSize { got: image.dim(), expected });
+            return Err(InferenceError::FrameSize {
+                got: image.dim(),
+                expected,
+            });
         }
         let run = |e: ort::Error| InferenceError::Run(e.to_string());
         let (_, input) = self.input.try_extract_tensor_mut::<f32>().map_err(run)?;
@@ -473,7 +502,9 @@ impl OnnxDepth {
         }
         let outputs = self.session.run_binding(&self.binding).map_err(run)?;
         let (_, depth) = outputs["depth"].try_extract_tensor::<f32>().map_err(run)?;
-        let (_, log_variance) = outputs["log_variance"].try_extract_tensor::<f32>().map_err(run)?;
+        let (_, log_variance) = outputs["log_variance"]
+            .try_extract_tensor::<f32>()
+            .map_err(run)?;
         out.set_from_network(depth, log_variance)
             .map_err(|e| InferenceError::Run(e.to_string()))
     }
@@ -505,13 +536,16 @@ impl DogSegmentation {
     }
 
     /// Segments one frame; the foreground mask is then [`DogSegmentation::foreground`].
-    pub fn segment(&mut self, image: ArrayView2<'_, f32>) -> Result<(), InferenceError> {
+    pub fn segment(&mut self, image: &ArrayView2<'_, f32>) -> Result<(), InferenceError> {
         let expected = self.output.foreground.dim();
         if image.dim() != expected {
-            return Err(InferenceError::FrameSize { got: image.dim(), expected });
+            return Err(InferenceError::FrameSize {
+                got: image.dim(),
+                expected,
+            });
         }
         self.segmenter
-            .segment_into(image, &mut self.workspace, &mut self.output)?;
+            .segment_into(image.view(), &mut self.workspace, &mut self.output)?;
         Ok(())
     }
 
@@ -538,9 +572,15 @@ pub enum DepthBackend {
 
 impl DepthBackend {
     /// Opens the configured backend for `bank`; the DoG thresholds at `z_threshold_m`.
-    pub fn open(config: &PerceptionConfig, bank: &PsfBank, z_threshold_m: f64) -> Result<Self, InferenceError> {
+    pub fn open(
+        config: &PerceptionConfig,
+        bank: &PsfBank,
+        z_threshold_m: f64,
+    ) -> Result<Self, InferenceError> {
         Ok(match config.backend {
-            Backend::Asternet => Self::Asternet(Box::new(OnnxDepth::open(config, &CameraFacts::of(bank))?)),
+            Backend::Asternet => {
+                Self::Asternet(Box::new(OnnxDepth::open(config, &CameraFacts::of(bank))?))
+            }
             Backend::Dog => Self::Dog(Box::new(DogSegmentation::new(bank, z_threshold_m)?)),
         })
     }

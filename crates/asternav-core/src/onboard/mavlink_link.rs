@@ -210,7 +210,6 @@ fn check_url(url: &str) -> Result<(), String> {
     }
 }
 
-
 /// ArduCopter flight modes, decoded from HEARTBEAT `custom_mode`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum CopterMode {

@@ -22,7 +22,9 @@ use std::time::{Duration, Instant};
 use super::camera::replay::ReplayCamera;
 use super::camera::synthetic::SyntheticCamera;
 use super::camera::zenoh_source::ZenohCamera;
-use super::camera::{CameraError, CameraHealth, CameraState, Frame, FrameSource, Stamp, run_capture};
+use super::camera::{
+    CameraError, CameraHealth, CameraState, Frame, FrameSource, Stamp, run_capture,
+};
 use super::config::{CameraSource, OnboardConfig};
 use super::inference::{DepthBackend, InferenceError};
 use super::mavlink_link::{MavlinkError, MavlinkLink, obstacle_sectors};
@@ -139,7 +141,9 @@ pub fn judge(
         CameraState::Stalled => return Some(Failsafe::CameraStalled),
         CameraState::Ok => {}
     }
-    if plan.stamp.sequence == 0 || now.saturating_duration_since(plan.stamp.captured_at) > perception_timeout {
+    if plan.stamp.sequence == 0
+        || now.saturating_duration_since(plan.stamp.captured_at) > perception_timeout
+    {
         return Some(Failsafe::PerceptionStalled);
     }
     plan.failure
@@ -148,7 +152,8 @@ pub fn judge(
 /// A depth map the planner must not follow: any NaN or infinity, or fewer than
 /// `min_valid_fraction` of its pixels with a finite positive depth (an empty map).
 pub fn depth_failure(depth: &DepthMap, min_valid_fraction: f32) -> Option<Failsafe> {
-    (depth.has_non_finite() || depth.valid_fraction() < min_valid_fraction).then_some(Failsafe::InvalidDepth)
+    (depth.has_non_finite() || depth.valid_fraction() < min_valid_fraction)
+        .then_some(Failsafe::InvalidDepth)
 }
 
 /// Loads `[optics] bank`, or simulates the default coded bank.
@@ -190,16 +195,19 @@ impl Runtime {
             .manifest
             .spec
             .as_ref()
-            .map(|spec| spec.camera.clone())
+            .map(|spec| spec.camera)
             .unwrap_or_default();
         let intrinsics = Intrinsics::from_camera(&camera_model);
-        let horizontal_fov_rad = 2.0 * (intrinsics.width_px as f64 / (2.0 * intrinsics.fx_px)).atan();
+        let horizontal_fov_rad =
+            2.0 * (intrinsics.width_px as f64 / (2.0 * intrinsics.fx_px)).atan();
         let planner = Planner::new(config.planner.clone(), intrinsics)?;
-        let backend = DepthBackend::open(&config.perception, &bank, config.planner.foreground_depth_m)?;
+        let backend =
+            DepthBackend::open(&config.perception, &bank, config.planner.foreground_depth_m)?;
         let backend_name = backend.name();
         tracing::info!(backend = backend_name, width, height, "perception ready");
 
-        let wants_zenoh = config.telemetry.enabled || matches!(config.camera.source, CameraSource::Zenoh(_));
+        let wants_zenoh =
+            config.telemetry.enabled || matches!(config.camera.source, CameraSource::Zenoh(_));
         let session = if wants_zenoh {
             match telemetry::open_session(&config.telemetry.listen, &config.telemetry.connect) {
                 Ok(session) => Some(session),
@@ -220,10 +228,18 @@ impl Runtime {
                 config.camera.synthetic_seed,
                 config.camera.rate_hz,
             )?),
-            CameraSource::Replay(dir) => Box::new(ReplayCamera::new(dir, config.camera.rate_hz, config.camera.replay_loop)),
+            CameraSource::Replay(dir) => Box::new(ReplayCamera::new(
+                dir,
+                config.camera.rate_hz,
+                config.camera.replay_loop,
+            )),
             CameraSource::Zenoh(key) => match &session {
                 Some(session) => Box::new(ZenohCamera::new(session.clone(), key)),
-                None => return Err(StartError::Zenoh("no session for the Zenoh camera".to_owned())),
+                None => {
+                    return Err(StartError::Zenoh(
+                        "no session for the Zenoh camera".to_owned(),
+                    ));
+                }
             },
             CameraSource::V4l2(device) => v4l2_source(device, config)?,
         };
@@ -244,8 +260,16 @@ impl Runtime {
             uptime_s: 0.0,
         };
         let (telemetry_inputs, feeds) = telemetry::feeds(height, width, initial_state);
-        let TelemetryInputs { depth: depth_feed, command, state, stats } = telemetry_inputs;
-        let frame = Frame { stamp: Stamp::none(), image: ndarray::Array2::zeros((height, width)) };
+        let TelemetryInputs {
+            depth: depth_feed,
+            command,
+            state,
+            stats,
+        } = telemetry_inputs;
+        let frame = Frame {
+            stamp: Stamp::none(),
+            image: ndarray::Array2::zeros((height, width)),
+        };
         let (mut frames_in, frames_out) = triple_buffer::triple_buffer(&frame);
         let (plans_in, plans_out) = triple_buffer::triple_buffer(&PlanMessage::none());
 
@@ -289,15 +313,26 @@ impl Runtime {
                 inferred: inferred.clone(),
                 min_valid_fraction: config.control.min_valid_fraction,
                 depth_period: Duration::from_secs_f64(1.0 / config.telemetry.depth_rate_hz),
-                obstacles: config.mavlink.send_obstacle_distance.then_some(horizontal_fov_rad as f32),
+                obstacles: config
+                    .mavlink
+                    .send_obstacle_distance
+                    .then_some(horizontal_fov_rad as f32),
             };
             spawn("inference", move || stage.run())?
         };
         let capture = {
-            let (running, health, camera_config) = (running.clone(), health.clone(), config.camera.clone());
+            let (running, health, camera_config) =
+                (running.clone(), health.clone(), config.camera.clone());
             let wake: Thread = inference.thread().clone();
             spawn("capture", move || {
-                run_capture(source, &camera_config, &health, &mut frames_in, &running, &|| wake.unpark());
+                run_capture(
+                    source,
+                    &camera_config,
+                    &health,
+                    &mut frames_in,
+                    &running,
+                    &|| wake.unpark(),
+                );
             })?
         };
         others.push(inference);
@@ -360,7 +395,10 @@ impl Runtime {
 
 #[cfg(feature = "v4l2")]
 fn v4l2_source(device: &Path, config: &OnboardConfig) -> Result<Box<dyn FrameSource>, StartError> {
-    Ok(Box::new(super::camera::v4l2::V4l2Camera::new(device, &config.camera)?))
+    Ok(Box::new(super::camera::v4l2::V4l2Camera::new(
+        device,
+        &config.camera,
+    )?))
 }
 
 #[cfg(not(feature = "v4l2"))]
@@ -406,8 +444,10 @@ impl InferenceStage {
                 .then_some(Failsafe::InvalidFrame);
             if failure.is_none() {
                 let result = match &mut self.backend {
-                    DepthBackend::Asternet(model) => model.estimate(frame.image.view(), &mut self.depth),
-                    DepthBackend::Dog(dog) => dog.segment(frame.image.view()),
+                    DepthBackend::Asternet(model) => {
+                        model.estimate(&frame.image.view(), &mut self.depth)
+                    }
+                    DepthBackend::Dog(dog) => dog.segment(&frame.image.view()),
                 };
                 match result {
                     Ok(()) => {
@@ -428,7 +468,12 @@ impl InferenceStage {
             let inferred_at = Instant::now();
             self.inferred.fetch_add(1, Ordering::Relaxed);
             let dt_s = last_capture
-                .map_or(0.05, |last| stamp.captured_at.saturating_duration_since(last).as_secs_f32())
+                .map_or(0.05, |last| {
+                    stamp
+                        .captured_at
+                        .saturating_duration_since(last)
+                        .as_secs_f32()
+                })
                 .clamp(0.001, 0.5);
             last_capture = Some(stamp.captured_at);
             let command = match failure {
@@ -565,17 +610,24 @@ impl ControlStage {
             let failsafe = judge(self.health.state(), &plan, now, self.perception_timeout);
             if failsafe != holding {
                 match failsafe {
-                    Some(reason) => tracing::warn!(reason = reason.name(), "fail-safe: holding (zero velocity)"),
+                    Some(reason) => {
+                        tracing::warn!(reason = reason.name(), "fail-safe: holding (zero velocity)")
+                    }
                     None => tracing::info!("perception healthy: following the planner"),
                 }
                 holding = failsafe;
             }
-            let command = if failsafe.is_some() { VelocityCommand::HOLD } else { plan.command };
+            let command = if failsafe.is_some() {
+                VelocityCommand::HOLD
+            } else {
+                plan.command
+            };
             let sent = self.send(command, failsafe.is_some(), &mut book);
             if fresh && failsafe.is_none() {
                 let latency_ms = plan.stamp.captured_at.elapsed().as_secs_f32() * 1e3;
                 book.frame_to_setpoint.record(latency_ms);
-                book.overhead.record((latency_ms - plan.inference_ms).max(0.0));
+                book.overhead
+                    .record((latency_ms - plan.inference_ms).max(0.0));
                 if self.send_obstacles
                     && let Err(e) = self.link.send_obstacle_distance(
                         &plan.obstacle_cm,
@@ -600,7 +652,11 @@ impl ControlStage {
     }
 
     fn send(&self, command: VelocityCommand, hold: bool, book: &mut ControlBook) -> bool {
-        let result = if hold { self.link.send_hold() } else { self.link.send_velocity(command) };
+        let result = if hold {
+            self.link.send_hold()
+        } else {
+            self.link.send_velocity(command)
+        };
         match result {
             Ok(sent) => sent,
             Err(e) => {
@@ -614,7 +670,13 @@ impl ControlStage {
         }
     }
 
-    fn report(&mut self, plan: &PlanMessage, command: VelocityCommand, failsafe: Option<Failsafe>, sent: bool) {
+    fn report(
+        &mut self,
+        plan: &PlanMessage,
+        command: VelocityCommand,
+        failsafe: Option<Failsafe>,
+        sent: bool,
+    ) {
         *self.command.input_buffer_mut() = CommandReport {
             sequence: plan.stamp.sequence,
             capture_time_unix_ns: plan.stamp.capture_unix_ns,
@@ -692,7 +754,11 @@ mod tests {
 
     fn plan_at(captured_at: Instant, failure: Option<Failsafe>) -> PlanMessage {
         PlanMessage {
-            stamp: Stamp { sequence: 5, captured_at, capture_unix_ns: 1 },
+            stamp: Stamp {
+                sequence: 5,
+                captured_at,
+                capture_unix_ns: 1,
+            },
             failure,
             ..PlanMessage::none()
         }
@@ -704,13 +770,28 @@ mod tests {
         let timeout = Duration::from_millis(200);
         let fresh = plan_at(now - Duration::from_millis(50), None);
         assert_eq!(judge(CameraState::Ok, &fresh, now, timeout), None);
-        assert_eq!(judge(CameraState::Reconnecting, &fresh, now, timeout), Some(Failsafe::CameraLost));
-        assert_eq!(judge(CameraState::Starting, &fresh, now, timeout), Some(Failsafe::CameraLost));
-        assert_eq!(judge(CameraState::Stalled, &fresh, now, timeout), Some(Failsafe::CameraStalled));
+        assert_eq!(
+            judge(CameraState::Reconnecting, &fresh, now, timeout),
+            Some(Failsafe::CameraLost)
+        );
+        assert_eq!(
+            judge(CameraState::Starting, &fresh, now, timeout),
+            Some(Failsafe::CameraLost)
+        );
+        assert_eq!(
+            judge(CameraState::Stalled, &fresh, now, timeout),
+            Some(Failsafe::CameraStalled)
+        );
         let stale = plan_at(now - Duration::from_millis(201), None);
-        assert_eq!(judge(CameraState::Ok, &stale, now, timeout), Some(Failsafe::PerceptionStalled));
+        assert_eq!(
+            judge(CameraState::Ok, &stale, now, timeout),
+            Some(Failsafe::PerceptionStalled)
+        );
         let nan = plan_at(now, Some(Failsafe::InvalidDepth));
-        assert_eq!(judge(CameraState::Ok, &nan, now, timeout), Some(Failsafe::InvalidDepth));
+        assert_eq!(
+            judge(CameraState::Ok, &nan, now, timeout),
+            Some(Failsafe::InvalidDepth)
+        );
         assert_eq!(
             judge(CameraState::Ok, &PlanMessage::none(), now, timeout),
             Some(Failsafe::PerceptionStalled),
@@ -727,10 +808,18 @@ mod tests {
         assert_eq!(depth_failure(&depth, 0.5), Some(Failsafe::InvalidDepth));
         depth.depth_m.fill(1.5);
         depth.sigma_m[[0, 0]] = f32::INFINITY;
-        assert_eq!(depth_failure(&depth, 0.5), Some(Failsafe::InvalidDepth), "sigma counts too");
+        assert_eq!(
+            depth_failure(&depth, 0.5),
+            Some(Failsafe::InvalidDepth),
+            "sigma counts too"
+        );
         depth.sigma_m.fill(0.1);
         depth.depth_m.slice_mut(ndarray::s![..3, ..]).fill(0.0);
-        assert_eq!(depth_failure(&depth, 0.5), Some(Failsafe::InvalidDepth), "5 of 20 valid < 50 %");
+        assert_eq!(
+            depth_failure(&depth, 0.5),
+            Some(Failsafe::InvalidDepth),
+            "5 of 20 valid < 50 %"
+        );
         assert_eq!(depth_failure(&depth, 0.25), None);
     }
 }

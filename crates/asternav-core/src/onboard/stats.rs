@@ -54,7 +54,11 @@ impl LatencyWindow {
 
     /// Nearest-rank p50 and p99 of the samples in the window.
     pub fn percentiles(&mut self) -> Percentiles {
-        let held = if self.filled { self.samples.len() } else { self.next };
+        let held = if self.filled {
+            self.samples.len()
+        } else {
+            self.next
+        };
         if held == 0 {
             return Percentiles::default();
         }
@@ -130,12 +134,24 @@ mod tests {
         for value in (1..=100).rev() {
             window.record(value as f32);
         }
-        assert_eq!(window.percentiles(), Percentiles { p50: 50.0, p99: 99.0 });
+        assert_eq!(
+            window.percentiles(),
+            Percentiles {
+                p50: 50.0,
+                p99: 99.0
+            }
+        );
         // 50 samples of 1000 overwrite the 50 oldest (100 down to 51): 1..=50 and 50 x 1000 remain.
         for _ in 0..50 {
             window.record(1000.0);
         }
-        assert_eq!(window.percentiles(), Percentiles { p50: 50.0, p99: 1000.0 });
+        assert_eq!(
+            window.percentiles(),
+            Percentiles {
+                p50: 50.0,
+                p99: 1000.0
+            }
+        );
         assert_eq!(window.total(), 150);
         let mut three = LatencyWindow::new(8);
         for v in [3.0, 1.0, 2.0] {

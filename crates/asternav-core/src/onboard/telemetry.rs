@@ -31,7 +31,8 @@ const SESSION_OPEN_LIMIT: Duration = Duration::from_secs(10);
 /// background; a listen port already taken is an error.
 pub fn open_session(listen: &[String], connect: &[String]) -> Result<Arc<zenoh::Session>, String> {
     let mut config = zenoh::Config::default();
-    let json = |values: &[String]| serde_json::to_string(values).unwrap_or_else(|_| "[]".to_owned());
+    let json =
+        |values: &[String]| serde_json::to_string(values).unwrap_or_else(|_| "[]".to_owned());
     let entries = [
         ("mode", "\"peer\"".to_owned()),
         ("listen/endpoints", json(listen)),
@@ -51,8 +52,13 @@ pub fn open_session(listen: &[String], connect: &[String]) -> Result<Arc<zenoh::
     });
     match rx.recv_timeout(SESSION_OPEN_LIMIT) {
         Ok(Ok(session)) => Ok(Arc::new(session)),
-        Ok(Err(e)) => Err(format!("cannot open the Zenoh session (listen {listen:?}, connect {connect:?}): {e}")),
-        Err(_) => Err(format!("opening the Zenoh session took longer than {} s", SESSION_OPEN_LIMIT.as_secs())),
+        Ok(Err(e)) => Err(format!(
+            "cannot open the Zenoh session (listen {listen:?}, connect {connect:?}): {e}"
+        )),
+        Err(_) => Err(format!(
+            "opening the Zenoh session took longer than {} s",
+            SESSION_OPEN_LIMIT.as_secs()
+        )),
     }
 }
 
@@ -133,7 +139,11 @@ pub struct TelemetryFeeds {
 }
 
 /// Preallocated feeds for depth maps of `height × width`.
-pub fn feeds(height: usize, width: usize, initial_state: StateSnapshot) -> (TelemetryInputs, TelemetryFeeds) {
+pub fn feeds(
+    height: usize,
+    width: usize,
+    initial_state: StateSnapshot,
+) -> (TelemetryInputs, TelemetryFeeds) {
     let snapshot = DepthSnapshot {
         stamp: Stamp::none(),
         depth: DepthMap::zeros(height, width),
@@ -216,20 +226,36 @@ pub fn run_publisher(
             let snapshot = feeds.depth.output_buffer();
             let meta = DepthMeta {
                 downsample,
-                flags: if snapshot.failsafe { DEPTH_FLAG_FAILSAFE } else { 0 },
+                flags: if snapshot.failsafe {
+                    DEPTH_FLAG_FAILSAFE
+                } else {
+                    0
+                },
                 sequence: snapshot.stamp.sequence,
                 capture_time_unix_ns: snapshot.stamp.capture_unix_ns,
             };
-            encode_depth(&meta, snapshot.depth.depth_m.view(), snapshot.depth.sigma_m.view(), &mut depth_bytes);
+            encode_depth(
+                &meta,
+                &snapshot.depth.depth_m.view(),
+                &snapshot.depth.sigma_m.view(),
+                &mut depth_bytes,
+            );
             put(0, &depth, depth_bytes.clone());
         }
         if feeds.command.update() {
-            put(1, &command, serde_json::to_vec(feeds.command.output_buffer()).unwrap_or_default());
+            put(
+                1,
+                &command,
+                serde_json::to_vec(feeds.command.output_buffer()).unwrap_or_default(),
+            );
         }
         feeds.state.update();
         let current = feeds.state.output_buffer();
         // Published on any change of what the message says, else every `state_period`.
-        let content = state_message(&StateSnapshot { uptime_s: 0.0, ..*current });
+        let content = state_message(&StateSnapshot {
+            uptime_s: 0.0,
+            ..*current
+        });
         let due = last_state
             .as_ref()
             .is_none_or(|(at, last)| at.elapsed() >= state_period || last != &content);
@@ -238,7 +264,11 @@ pub fn run_publisher(
             last_state = Some((Instant::now(), content));
         }
         if feeds.stats.update() {
-            put(3, &stats, serde_json::to_vec(feeds.stats.output_buffer()).unwrap_or_default());
+            put(
+                3,
+                &stats,
+                serde_json::to_vec(feeds.stats.output_buffer()).unwrap_or_default(),
+            );
         }
         std::thread::sleep(Duration::from_millis(5));
     }

@@ -106,20 +106,33 @@ fn u64_at(bytes: &[u8], offset: usize) -> u64 {
 fn read_header(bytes: &[u8], magic: [u8; 4], layout: &'static str) -> Result<[u16; 4], WireError> {
     let bad = |reason: String| WireError { layout, reason };
     if bytes.len() < HEADER_LEN {
-        return Err(bad(format!("{} bytes is shorter than the {HEADER_LEN}-byte header", bytes.len())));
+        return Err(bad(format!(
+            "{} bytes is shorter than the {HEADER_LEN}-byte header",
+            bytes.len()
+        )));
     }
     if bytes[..4] != magic {
-        return Err(bad(format!("magic {:?} is not {layout:?}", String::from_utf8_lossy(&bytes[..4]))));
+        return Err(bad(format!(
+            "magic {:?} is not {layout:?}",
+            String::from_utf8_lossy(&bytes[..4])
+        )));
     }
     let version = u16_at(bytes, 4);
     if version != VERSION {
-        return Err(bad(format!("version {version} is not supported (expected {VERSION})")));
+        return Err(bad(format!(
+            "version {version} is not supported (expected {VERSION})"
+        )));
     }
     let header_len = u16_at(bytes, 6);
     if usize::from(header_len) != HEADER_LEN {
         return Err(bad(format!("header_len {header_len} is not {HEADER_LEN}")));
     }
-    Ok([u16_at(bytes, 8), u16_at(bytes, 10), u16_at(bytes, 12), u16_at(bytes, 14)])
+    Ok([
+        u16_at(bytes, 8),
+        u16_at(bytes, 10),
+        u16_at(bytes, 12),
+        u16_at(bytes, 14),
+    ])
 }
 
 fn to_millimetres(metres: f32) -> u16 {
@@ -135,8 +148,8 @@ fn to_millimetres(metres: f32) -> u16 {
 /// an `ANDP` message in `out`. Depth 0 means no return.
 pub fn encode_depth(
     meta: &DepthMeta,
-    depth_m: ArrayView2<'_, f32>,
-    sigma_m: ArrayView2<'_, f32>,
+    depth_m: &ArrayView2<'_, f32>,
+    sigma_m: &ArrayView2<'_, f32>,
     out: &mut Vec<u8>,
 ) {
     let step = usize::from(meta.downsample.max(1));
@@ -167,7 +180,10 @@ pub fn decode_depth(bytes: &[u8]) -> Result<(DepthHeader, Vec<u16>, Vec<u16>), W
     if bytes.len() != expected {
         return Err(WireError {
             layout: "ANDP",
-            reason: format!("{} bytes, but a {width}x{height} map takes {expected}", bytes.len()),
+            reason: format!(
+                "{} bytes, but a {width}x{height} map takes {expected}",
+                bytes.len()
+            ),
         });
     }
     let values: Vec<u16> = bytes[HEADER_LEN..]
@@ -189,7 +205,7 @@ pub fn decode_depth(bytes: &[u8]) -> Result<(DepthHeader, Vec<u16>, Vec<u16>), W
 }
 
 /// Encodes a frame of linear values as an `ANFR` message in `out`.
-pub fn encode_frame(header: &FrameHeader, image: ArrayView2<'_, f32>, out: &mut Vec<u8>) {
+pub fn encode_frame(header: &FrameHeader, image: &ArrayView2<'_, f32>, out: &mut Vec<u8>) {
     write_header(
         out,
         FRAME_MAGIC,
@@ -210,13 +226,23 @@ pub fn encode_frame(header: &FrameHeader, image: ArrayView2<'_, f32>, out: &mut 
 
 /// Decodes an `ANFR` message into `image`, which must have the frame's size. Non-finite
 /// f32 pixels are kept as they are: the perception fail-safe judges them, not the decoder.
-pub fn decode_frame_into(bytes: &[u8], image: &mut ArrayViewMut2<'_, f32>) -> Result<FrameHeader, WireError> {
-    let bad = |reason: String| WireError { layout: "ANFR", reason };
+pub fn decode_frame_into(
+    bytes: &[u8],
+    image: &mut ArrayViewMut2<'_, f32>,
+) -> Result<FrameHeader, WireError> {
+    let bad = |reason: String| WireError {
+        layout: "ANFR",
+        reason,
+    };
     let [width, height, encoding, _] = read_header(bytes, FRAME_MAGIC, "ANFR")?;
     let encoding = match encoding {
         0 => FrameEncoding::F32,
         1 => FrameEncoding::U16,
-        other => return Err(bad(format!("pixel encoding {other} is unknown (0 = f32, 1 = u16)"))),
+        other => {
+            return Err(bad(format!(
+                "pixel encoding {other} is unknown (0 = f32, 1 = u16)"
+            )));
+        }
     };
     if (usize::from(height), usize::from(width)) != image.dim() {
         return Err(bad(format!(
@@ -231,7 +257,10 @@ pub fn decode_frame_into(bytes: &[u8], image: &mut ArrayViewMut2<'_, f32>) -> Re
     };
     let expected = HEADER_LEN + bytes_per_pixel * usize::from(width) * usize::from(height);
     if bytes.len() != expected {
-        return Err(bad(format!("{} bytes, but a {width}x{height} frame takes {expected}", bytes.len())));
+        return Err(bad(format!(
+            "{} bytes, but a {width}x{height} frame takes {expected}",
+            bytes.len()
+        )));
     }
     let pixels = bytes[HEADER_LEN..].chunks_exact(bytes_per_pixel);
     for (dst, src) in image.iter_mut().zip(pixels) {
@@ -265,7 +294,7 @@ mod tests {
             capture_time_unix_ns: 1_700_000_000_123_456_789,
         };
         let mut bytes = Vec::new();
-        encode_depth(&meta, depth.view(), sigma.view(), &mut bytes);
+        encode_depth(&meta, &depth.view(), &sigma.view(), &mut bytes);
         let mut expected = b"ANDP".to_vec();
         for v in [1_u16, 32, 2, 2, 2, 1] {
             expected.extend_from_slice(&v.to_le_bytes());
@@ -287,9 +316,15 @@ mod tests {
     fn frames_round_trip_in_both_encodings() {
         let image = array![[0.0_f32, 0.25], [0.5, 1.0], [0.125, 0.75]];
         for encoding in [FrameEncoding::F32, FrameEncoding::U16] {
-            let header = FrameHeader { width: 2, height: 3, encoding, sequence: 3, capture_time_unix_ns: 42 };
+            let header = FrameHeader {
+                width: 2,
+                height: 3,
+                encoding,
+                sequence: 3,
+                capture_time_unix_ns: 42,
+            };
             let mut bytes = Vec::new();
-            encode_frame(&header, image.view(), &mut bytes);
+            encode_frame(&header, &image.view(), &mut bytes);
             let mut back = Array2::zeros((3, 2));
             let decoded = decode_frame_into(&bytes, &mut back.view_mut()).unwrap();
             assert_eq!(decoded, header);
@@ -302,23 +337,44 @@ mod tests {
     #[test]
     fn malformed_messages_say_what_is_wrong() {
         let image = Array2::<f32>::zeros((2, 2));
-        let header = FrameHeader { width: 2, height: 2, encoding: FrameEncoding::F32, sequence: 0, capture_time_unix_ns: 0 };
+        let header = FrameHeader {
+            width: 2,
+            height: 2,
+            encoding: FrameEncoding::F32,
+            sequence: 0,
+            capture_time_unix_ns: 0,
+        };
         let mut good = Vec::new();
-        encode_frame(&header, image.view(), &mut good);
+        encode_frame(&header, &image.view(), &mut good);
         let mut out = Array2::zeros((2, 2));
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (good[..10].to_vec(), "shorter"),
             ([b"XXXX", &good[4..]].concat(), "magic"),
-            ([&good[..4], &9_u16.to_le_bytes(), &good[6..]].concat(), "version"),
-            ([&good[..12], &5_u16.to_le_bytes(), &good[14..]].concat(), "encoding"),
+            (
+                [&good[..4], &9_u16.to_le_bytes(), &good[6..]].concat(),
+                "version",
+            ),
+            (
+                [&good[..12], &5_u16.to_le_bytes(), &good[14..]].concat(),
+                "encoding",
+            ),
             (good[..good.len() - 1].to_vec(), "bytes"),
         ];
         for (bytes, needle) in cases {
-            let err = decode_frame_into(&bytes, &mut out.view_mut()).unwrap_err().to_string();
+            let err = decode_frame_into(&bytes, &mut out.view_mut())
+                .unwrap_err()
+                .to_string();
             assert!(err.contains(needle), "{needle}: {err}");
         }
-        let err = decode_frame_into(&good, &mut Array2::zeros((3, 2)).view_mut()).unwrap_err().to_string();
+        let err = decode_frame_into(&good, &mut Array2::zeros((3, 2)).view_mut())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("camera is 2x3"), "{err}");
-        assert!(decode_depth(&good).unwrap_err().to_string().contains("magic"));
+        assert!(
+            decode_depth(&good)
+                .unwrap_err()
+                .to_string()
+                .contains("magic")
+        );
     }
 }

@@ -71,7 +71,11 @@ pub trait FrameSource: Send {
     /// Releases the device (before a reopen).
     fn close(&mut self);
     /// Waits at most `timeout` for the next frame and writes it into `image`.
-    fn capture(&mut self, image: &mut Array2<f32>, timeout: Duration) -> Result<Capture, CameraError>;
+    fn capture(
+        &mut self,
+        image: &mut Array2<f32>,
+        timeout: Duration,
+    ) -> Result<Capture, CameraError>;
 }
 
 /// When and in what order a frame was captured; it travels with everything derived from it.
@@ -329,7 +333,11 @@ mod tests {
             Ok(())
         }
         fn close(&mut self) {}
-        fn capture(&mut self, image: &mut Array2<f32>, timeout: Duration) -> Result<Capture, CameraError> {
+        fn capture(
+            &mut self,
+            image: &mut Array2<f32>,
+            timeout: Duration,
+        ) -> Result<Capture, CameraError> {
             let step = self.steps.lock().unwrap().pop();
             match step {
                 Some(Ok(Capture::Frame { capture_unix_ns })) => {
@@ -347,18 +355,31 @@ mod tests {
 
     #[test]
     fn frames_flow_then_a_stall_is_reported_and_a_loss_reopens() {
-        let lost = CameraError::Lost { source_name: "scripted".into(), reason: "unplugged".into() };
-        let malformed = CameraError::Malformed { source_name: "scripted".into(), reason: "short".into() };
+        let lost = CameraError::Lost {
+            source_name: "scripted".into(),
+            reason: "unplugged".into(),
+        };
+        let malformed = CameraError::Malformed {
+            source_name: "scripted".into(),
+            reason: "short".into(),
+        };
         // Popped from the back: frame, malformed, lost (reopen), frame, then silence.
         let steps = vec![
-            Ok(Capture::Frame { capture_unix_ns: Some(99) }),
+            Ok(Capture::Frame {
+                capture_unix_ns: Some(99),
+            }),
             Err(lost),
             Err(malformed),
-            Ok(Capture::Frame { capture_unix_ns: Some(42) }),
+            Ok(Capture::Frame {
+                capture_unix_ns: Some(42),
+            }),
         ];
         let steps = Arc::new(Mutex::new(steps));
         let opens = Arc::new(AtomicU64::new(0));
-        let mut source = Box::new(Scripted { steps: steps.clone(), opens: opens.clone() });
+        let mut source = Box::new(Scripted {
+            steps: steps.clone(),
+            opens: opens.clone(),
+        });
         source.open().unwrap();
         let config = CameraConfig {
             stall_timeout_s: 0.05,
@@ -368,11 +389,16 @@ mod tests {
         };
         let health = Arc::new(CameraHealth::default());
         let running = Arc::new(AtomicBool::new(true));
-        let initial = Frame { stamp: Stamp::none(), image: Array2::zeros((2, 3)) };
+        let initial = Frame {
+            stamp: Stamp::none(),
+            image: Array2::zeros((2, 3)),
+        };
         let (mut input, mut output) = triple_buffer::triple_buffer(&initial);
         let thread = {
             let (health, running) = (health.clone(), running.clone());
-            std::thread::spawn(move || run_capture(source, &config, &health, &mut input, &running, &|| {}))
+            std::thread::spawn(move || {
+                run_capture(source, &config, &health, &mut input, &running, &|| {})
+            })
         };
         let deadline = Instant::now() + Duration::from_secs(5);
         while health.state() != CameraState::Stalled && Instant::now() < deadline {
@@ -383,10 +409,17 @@ mod tests {
         assert_eq!(health.state(), CameraState::Stalled);
         assert_eq!(health.frames.load(Ordering::SeqCst), 2);
         assert_eq!(health.malformed.load(Ordering::SeqCst), 1);
-        assert_eq!(opens.load(Ordering::SeqCst), 2, "the loss reopens the camera once");
+        assert_eq!(
+            opens.load(Ordering::SeqCst),
+            2,
+            "the loss reopens the camera once"
+        );
         assert_eq!(health.reopens.load(Ordering::SeqCst), 1);
         let newest = output.read();
-        assert_eq!((newest.stamp.sequence, newest.stamp.capture_unix_ns), (2, 99));
+        assert_eq!(
+            (newest.stamp.sequence, newest.stamp.capture_unix_ns),
+            (2, 99)
+        );
         assert!(newest.image.iter().all(|&v| v == 0.5));
     }
 }

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use ndarray::Array2;
 
-use super::{Capture, CameraError, FrameSource, Pacer};
+use super::{CameraError, Capture, FrameSource, Pacer};
 use crate::image_io::read_gray_png;
 
 /// Replays `*.png` in name order; at the end it loops or reports the camera lost.
@@ -60,7 +60,11 @@ impl FrameSource for ReplayCamera {
         self.files.clear();
     }
 
-    fn capture(&mut self, image: &mut Array2<f32>, timeout: Duration) -> Result<Capture, CameraError> {
+    fn capture(
+        &mut self,
+        image: &mut Array2<f32>,
+        timeout: Duration,
+    ) -> Result<Capture, CameraError> {
         if self.next == self.files.len() {
             if !self.looping {
                 return Err(CameraError::Lost {
@@ -94,7 +98,9 @@ impl FrameSource for ReplayCamera {
         ndarray::Zip::from(image)
             .and(&png.pixels)
             .for_each(|dst, &dn| *dst = f32::from(dn) * scale);
-        Ok(Capture::Frame { capture_unix_ns: None })
+        Ok(Capture::Frame {
+            capture_unix_ns: None,
+        })
     }
 }
 
@@ -114,7 +120,10 @@ mod tests {
         camera.open().unwrap();
         let mut image = Array2::zeros((2, 3));
         let long = Duration::from_secs(1);
-        assert!(matches!(camera.capture(&mut image, long), Ok(Capture::Frame { .. })));
+        assert!(matches!(
+            camera.capture(&mut image, long),
+            Ok(Capture::Frame { .. })
+        ));
         assert!(image.iter().all(|&v| v == 1.0), "a.png first");
         camera.capture(&mut image, long).unwrap();
         assert!(image.iter().all(|&v| (v - 1000.0 / 65535.0).abs() < 1e-7));
@@ -128,16 +137,24 @@ mod tests {
         for _ in 0..3 {
             let _ = looping.capture(&mut image, long);
         }
-        assert!(matches!(looping.capture(&mut image, long), Ok(Capture::Frame { .. })));
+        assert!(matches!(
+            looping.capture(&mut image, long),
+            Ok(Capture::Frame { .. })
+        ));
         assert!(image.iter().all(|&v| v == 1.0), "back to a.png");
     }
 
     #[test]
     fn an_empty_or_missing_folder_does_not_open() {
         let dir = tempfile::tempdir().unwrap();
-        let err = ReplayCamera::new(dir.path(), 10.0, true).open().unwrap_err().to_string();
+        let err = ReplayCamera::new(dir.path(), 10.0, true)
+            .open()
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("no .png frames"), "{err}");
-        let err = ReplayCamera::new(&dir.path().join("nope"), 10.0, true).open().unwrap_err();
+        let err = ReplayCamera::new(&dir.path().join("nope"), 10.0, true)
+            .open()
+            .unwrap_err();
         assert!(matches!(err, CameraError::Open { .. }));
     }
 }

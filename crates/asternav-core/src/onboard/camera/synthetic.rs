@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use ndarray::Array2;
 
-use super::{Capture, CameraError, FrameSource, Pacer};
+use super::{CameraError, Capture, FrameSource, Pacer};
 use crate::bank::PsfBank;
 use crate::synth::{Generator, SampleRecord, Scratch, SynthConfig};
 
@@ -61,17 +61,22 @@ impl FrameSource for SyntheticCamera {
 
     fn close(&mut self) {}
 
-    fn capture(&mut self, image: &mut Array2<f32>, timeout: Duration) -> Result<Capture, CameraError> {
+    fn capture(
+        &mut self,
+        image: &mut Array2<f32>,
+        timeout: Duration,
+    ) -> Result<Capture, CameraError> {
         if !self.pacer.wait(timeout) {
             return Ok(Capture::Nothing);
         }
         let (height, width) = self.generator.size_px();
-        let pixels = image.as_slice_mut().filter(|p| p.len() == height * width).ok_or_else(|| {
-            CameraError::Malformed {
+        let pixels = image
+            .as_slice_mut()
+            .filter(|p| p.len() == height * width)
+            .ok_or_else(|| CameraError::Malformed {
                 source_name: self.name(),
                 reason: format!("frame buffer is not a contiguous {width}x{height} image"),
-            }
-        })?;
+            })?;
         self.generator.generate_sample(
             self.seed,
             self.index,
@@ -82,6 +87,8 @@ impl FrameSource for SyntheticCamera {
             &mut self.record,
         );
         self.index += 1;
-        Ok(Capture::Frame { capture_unix_ns: None })
+        Ok(Capture::Frame {
+            capture_unix_ns: None,
+        })
     }
 }

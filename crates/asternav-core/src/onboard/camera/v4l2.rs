@@ -13,7 +13,7 @@ use v4l::io::traits::CaptureStream;
 use v4l::video::Capture as _;
 use v4l::{Device, FourCC};
 
-use super::{Capture, CameraError, FrameSource};
+use super::{CameraError, Capture, FrameSource};
 use crate::frame_format::{FrameLayout, PixelFormat, decode};
 use crate::onboard::config::CameraConfig;
 
@@ -64,15 +64,20 @@ impl FrameSource for V4l2Camera {
     }
 
     fn open(&mut self) -> Result<(), CameraError> {
-        let device = Device::with_path(&self.device_path).map_err(|e| self.open_error(e.to_string()))?;
-        let mut format = device.format().map_err(|e| self.open_error(format!("reading the format: {e}")))?;
+        let device =
+            Device::with_path(&self.device_path).map_err(|e| self.open_error(e.to_string()))?;
+        let mut format = device
+            .format()
+            .map_err(|e| self.open_error(format!("reading the format: {e}")))?;
         format.width = self.width_px;
         format.height = self.height_px;
         format.fourcc = FourCC::new(&self.fourcc);
         let format = device
             .set_format(&format)
             .map_err(|e| self.open_error(format!("setting the format: {e}")))?;
-        if format.fourcc.repr != self.fourcc || (format.width, format.height) != (self.width_px, self.height_px) {
+        if format.fourcc.repr != self.fourcc
+            || (format.width, format.height) != (self.width_px, self.height_px)
+        {
             return Err(self.open_error(format!(
                 "asked for {:?} {}x{}, the device offers {:?} {}x{}",
                 String::from_utf8_lossy(&self.fourcc),
@@ -84,7 +89,8 @@ impl FrameSource for V4l2Camera {
             )));
         }
         let layout = FrameLayout {
-            format: PixelFormat::from_fourcc(self.fourcc).map_err(|e| self.open_error(e.to_string()))?,
+            format: PixelFormat::from_fourcc(self.fourcc)
+                .map_err(|e| self.open_error(e.to_string()))?,
             width_px: format.width as usize,
             height_px: format.height as usize,
             bytes_per_line: format.stride as usize,
@@ -99,7 +105,11 @@ impl FrameSource for V4l2Camera {
         self.open = None;
     }
 
-    fn capture(&mut self, image: &mut Array2<f32>, timeout: Duration) -> Result<Capture, CameraError> {
+    fn capture(
+        &mut self,
+        image: &mut Array2<f32>,
+        timeout: Duration,
+    ) -> Result<Capture, CameraError> {
         let name = self.name();
         let black_level = self.black_level_dn;
         let (_, stream, layout) = self.open.as_mut().ok_or_else(|| CameraError::Lost {
@@ -132,10 +142,14 @@ impl FrameSource for V4l2Camera {
             source_name: name.clone(),
             reason: "frame buffer is not contiguous".to_owned(),
         })?;
-        decode(layout, black_level, &buffer[..used], pixels).map_err(|e| CameraError::Malformed {
-            source_name: name,
-            reason: e.to_string(),
+        decode(layout, black_level, &buffer[..used], pixels).map_err(|e| {
+            CameraError::Malformed {
+                source_name: name,
+                reason: e.to_string(),
+            }
         })?;
-        Ok(Capture::Frame { capture_unix_ns: None })
+        Ok(Capture::Frame {
+            capture_unix_ns: None,
+        })
     }
 }

@@ -11,7 +11,7 @@ use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 
-use super::{Capture, CameraError, FrameSource};
+use super::{CameraError, Capture, FrameSource};
 use crate::onboard::wire::decode_frame_into;
 
 /// Subscribes to `key` on a shared session.
@@ -59,21 +59,30 @@ impl FrameSource for ZenohCamera {
         }
     }
 
-    fn capture(&mut self, image: &mut Array2<f32>, timeout: Duration) -> Result<Capture, CameraError> {
+    fn capture(
+        &mut self,
+        image: &mut Array2<f32>,
+        timeout: Duration,
+    ) -> Result<Capture, CameraError> {
         let lost = |reason: String| CameraError::Lost {
             source_name: format!("zenoh:{}", self.key),
             reason,
         };
-        let subscriber = self.subscriber.as_ref().ok_or_else(|| lost("not open".to_owned()))?;
+        let subscriber = self
+            .subscriber
+            .as_ref()
+            .ok_or_else(|| lost("not open".to_owned()))?;
         let sample = match subscriber.recv_timeout(timeout) {
             Ok(Some(sample)) => sample,
             Ok(None) => return Ok(Capture::Nothing),
             Err(e) => return Err(lost(e.to_string())),
         };
         let payload = sample.payload().to_bytes();
-        let header = decode_frame_into(&payload, &mut image.view_mut()).map_err(|e| CameraError::Malformed {
-            source_name: self.name(),
-            reason: e.to_string(),
+        let header = decode_frame_into(&payload, &mut image.view_mut()).map_err(|e| {
+            CameraError::Malformed {
+                source_name: self.name(),
+                reason: e.to_string(),
+            }
         })?;
         Ok(Capture::Frame {
             capture_unix_ns: Some(header.capture_time_unix_ns).filter(|&ns| ns > 0),
