@@ -12,6 +12,8 @@ from typing import Any
 
 from asternav import optics
 
+DEFAULT_TELEMETRY_ENDPOINT = "tcp/127.0.0.1:7447"
+
 
 def _depths(text: str) -> list[float]:
     """Parses ``0.5,0.75,1.0`` or ``START:STOP:STEP`` (inclusive stop)."""
@@ -245,6 +247,45 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _telemetry(args: argparse.Namespace) -> int:
+    from asternav import telemetry
+
+    connect = args.connect if args.connect or args.listen else [DEFAULT_TELEMETRY_ENDPOINT]
+    summary = telemetry.subscribe(
+        connect=connect,
+        listen=args.listen,
+        prefix=args.prefix,
+        save_depth=args.save_depth,
+        count=args.count,
+        duration_s=args.duration,
+        json_lines=args.json,
+    )
+    counts = ", ".join(f"{n} {topic}" for topic, n in summary.received.items())
+    print(
+        f"asternav telemetry: {counts} in {summary.elapsed_s:.1f} s "
+        f"({summary.rejected} rejected, {summary.dropped} dropped)"
+        + (f"; saved {len(summary.saved)} PNGs in {args.save_depth}" if summary.saved else "")
+        + ("; interrupted" if summary.interrupted else ""),
+        file=sys.stderr,
+    )
+    depth = summary.received["depth"]
+    if args.count is not None and depth < args.count and not summary.interrupted:
+        raise telemetry.TelemetryError(
+            f"got {depth} of {args.count} depth frames in {args.duration:g} s"
+        )
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from err
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def _synth_config_overrides(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text()
@@ -430,6 +471,42 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--markdown", type=Path, default=None, help="table to write")
     compare.add_argument("--plot", type=Path, default=None, help="PNG bar chart to write")
     compare.set_defaults(run=_compare)
+
+    watcher = commands.add_parser(
+        "telemetry",
+        help="watch the onboard runtime's Zenoh telemetry (needs the onboard extra)",
+        description="Subscribes to PREFIX/depth, /cmd, /state and /stats (docs/telemetry.md); "
+        "prints one line per stats message and per change of state, and saves depth frames.",
+    )
+    watcher.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to, repeatable (default {DEFAULT_TELEMETRY_ENDPOINT} "
+        "unless --listen is given)",
+    )
+    watcher.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on"
+    )
+    watcher.add_argument("--prefix", default="asternav", help="key prefix (default asternav)")
+    watcher.add_argument(
+        "--save-depth",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="save each depth frame as DIR/depth_SEQUENCE.png (16-bit, millimetres)",
+    )
+    watcher.add_argument(
+        "--count", type=_positive_int, default=None, help="exit after N depth frames"
+    )
+    watcher.add_argument(
+        "--duration", type=_positive_float, default=None, metavar="S", help="exit after S seconds"
+    )
+    watcher.add_argument(
+        "--json", action="store_true", help='one JSON line per message: {"topic", "data"}'
+    )
+    watcher.set_defaults(run=_telemetry)
     return parser
 
 
