@@ -153,7 +153,7 @@ def test_float_metres_survive_the_round_trip_to_millimetres() -> None:
     ],
 )
 def test_decode_rejects(payload: bytes, message: str) -> None:
-    with pytest.raises(TelemetryError, match="^depth: ") as err:
+    with pytest.raises(TelemetryError, match=r"^depth: ") as err:
         decode_depth(payload)
     assert message in str(err.value)
 

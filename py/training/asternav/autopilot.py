@@ -91,9 +91,7 @@ class FakeAutopilot:
         from pymavlink import mavutil
 
         self._mavlink: Any = mavutil.mavlink
-        self._modes: dict[str, int] = mavutil.mode_mapping_byname(
-            self._mavlink.MAV_TYPE_QUADROTOR
-        )
+        self._modes: dict[str, int] = mavutil.mode_mapping_byname(self._mavlink.MAV_TYPE_QUADROTOR)
         if not 1 <= system_id <= 255:
             raise AutopilotError(f"system_id must be in 1..255, got {system_id}")
         if not heartbeat_period_s > 0:

@@ -77,7 +77,8 @@ class DepthFrame:
     @property
     def depth_mm(self) -> npt.NDArray[np.uint16]:
         """The depth as published: millimetres, 0 = invalid."""
-        return np.rint(self.depth_m * 1000.0).astype(np.uint16)
+        depth_mm: npt.NDArray[np.uint16] = np.rint(self.depth_m * 1000.0).astype(np.uint16)
+        return depth_mm
 
 
 def decode_depth(payload: bytes) -> DepthFrame:
@@ -355,6 +356,7 @@ def subscribe(
     start = time.monotonic()
     deadline = None if duration_s is None else start + duration_s
     session = None
+    # Any: the zenoh stubs leave undeclare() and close() untyped.
     subscribers: list[Any] = []
     last_state: dict[str, Any] | None = None
     try:
