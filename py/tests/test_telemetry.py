@@ -6,12 +6,14 @@ from __future__ import annotations
 import json
 import math
 import queue
+import signal
 import socket
 import struct
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -265,7 +267,9 @@ def lines_of(process: subprocess.Popen[str]) -> tuple[queue.Queue[str], threadin
     return lines, thread
 
 
-def test_cli_receives_a_real_publisher(tmp_path: Path) -> None:
+@pytest.fixture
+def zenoh_publishers() -> Iterator[tuple[str, dict[str, Any]]]:
+    """A peer session listening on a free loopback port, with a publisher per test/TOPIC."""
     zenoh = pytest.importorskip("zenoh")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config = zenoh.Config()
@@ -277,24 +281,32 @@ def test_cli_receives_a_real_publisher(tmp_path: Path) -> None:
         "scouting/gossip/enabled": False,
     }.items():
         config.insert_json5(key, json.dumps(value))
+    with zenoh.open(config) as session:
+        yield endpoint, {t: session.declare_publisher(f"test/{t}") for t in telemetry.TOPICS}
+
+
+def wait_until_matched(publishers: dict[str, Any], deadline: float) -> None:
+    while not all(p.matching_status.matching for p in publishers.values()):
+        assert time.monotonic() < deadline, "the CLI's subscribers never matched"
+        time.sleep(0.05)
+
+
+def test_cli_receives_a_real_publisher(
+    tmp_path: Path, zenoh_publishers: tuple[str, dict[str, Any]]
+) -> None:
+    endpoint, publishers = zenoh_publishers
     out = tmp_path / "frames"
     command = asternav_command(
         "--connect", endpoint, "--prefix", "test", "--count", "2", "--duration", "60",
         "--save-depth", str(out), "--json",
     )  # fmt: skip
-    with (
-        zenoh.open(config) as session,
-        subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        ) as process,
-    ):
-        publishers = {t: session.declare_publisher(f"test/{t}") for t in telemetry.TOPICS}
+    with subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    ) as process:
         try:
             lines, pump = lines_of(process)
             deadline = time.monotonic() + 45
-            while not all(p.matching_status.matching for p in publishers.values()):
-                assert time.monotonic() < deadline, "the CLI's subscribers never matched"
-                time.sleep(0.05)
+            wait_until_matched(publishers, deadline)
             # Until the CLI prints a stats line, nothing else is sent: a sample published
             # before its route is complete would be lost.
             received: list[dict[str, Any]] = []
@@ -349,6 +361,24 @@ def test_cli_receives_a_real_publisher(tmp_path: Path) -> None:
         np.testing.assert_array_equal(png, expected)
     assert "2 depth, 1 cmd, 1 state" in stderr
     assert "saved 2 PNGs" in stderr
+
+
+def test_cli_stops_cleanly_on_ctrl_c(zenoh_publishers: tuple[str, dict[str, Any]]) -> None:
+    endpoint, publishers = zenoh_publishers
+    command = asternav_command("--connect", endpoint, "--prefix", "test", "--duration", "60")
+    with subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    ) as process:
+        try:
+            wait_until_matched(publishers, time.monotonic() + 45)
+            process.send_signal(signal.SIGINT)
+            _, stderr = process.communicate(timeout=30)
+        finally:
+            process.kill()
+    assert process.returncode == 0, stderr
+    assert "0 depth, 0 cmd, 0 state, 0 stats" in stderr
+    assert "interrupted" in stderr
+    assert "Traceback" not in stderr
 
 
 def test_cli_without_a_publisher_times_out_with_an_error() -> None:
