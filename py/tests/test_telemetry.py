@@ -327,6 +327,7 @@ def test_cli_receives_a_real_publisher(
                     received.append(json.loads(lines.get(timeout=0.5)))
                 except queue.Empty:
                     continue
+            publishers["depth"].put(hand_packed(magic=b"PNDA"))  # reported and skipped
             publishers["depth"].put(hand_packed(width=3, height=2))
             second_mm = DEPTH_MM[::-1].copy()
             publishers["depth"].put(
@@ -360,7 +361,8 @@ def test_cli_receives_a_real_publisher(
         assert png.dtype == np.uint16
         np.testing.assert_array_equal(png, expected)
     assert "2 depth, 1 cmd, 1 state" in stderr
-    assert "saved 2 PNGs" in stderr
+    assert "(1 rejected, 0 dropped); saved 2 PNGs" in stderr
+    assert "skipped a message: depth: bad magic b'PNDA'" in stderr
 
 
 def test_cli_stops_cleanly_on_ctrl_c(zenoh_publishers: tuple[str, dict[str, Any]]) -> None:
@@ -412,8 +414,12 @@ def test_cli_bad_arguments_are_one_clear_error(args: list[str], message: str) ->
     assert "Traceback" not in done.stderr
 
 
-def test_subscribe_checks_its_arguments() -> None:
+def test_subscribe_checks_its_arguments(tmp_path: Path) -> None:
     with pytest.raises(TelemetryError, match="at least one endpoint"):
         telemetry.subscribe()
     with pytest.raises(TelemetryError, match="count must be >= 1"):
         telemetry.subscribe(connect=["tcp/127.0.0.1:7447"], count=0)
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    with pytest.raises(TelemetryError, match="cannot create --save-depth folder"):
+        telemetry.subscribe(connect=["tcp/127.0.0.1:7447"], save_depth=not_a_folder)

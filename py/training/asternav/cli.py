@@ -498,7 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="save each depth frame as DIR/depth_SEQUENCE.png (16-bit, millimetres)",
     )
     watcher.add_argument(
-        "--count", type=_positive_int, default=None, help="exit after N depth frames"
+        "--count", type=_positive_int, default=None, metavar="N", help="exit after N depth frames"
     )
     watcher.add_argument(
         "--duration", type=_positive_float, default=None, metavar="S", help="exit after S seconds"

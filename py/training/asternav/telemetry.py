@@ -318,8 +318,8 @@ def subscribe(
     count: int | None = None,
     duration_s: float | None = None,
     json_lines: bool = False,
-    out: TextIO = sys.stdout,
-    err: TextIO = sys.stderr,
+    out: TextIO | None = None,
+    err: TextIO | None = None,
 ) -> Summary:
     """Subscribes to the four telemetry keys and reports each message until a stop condition.
 
@@ -327,8 +327,11 @@ def subscribe(
     (``Summary.interrupted``). Prints one line per stats message and one per change of state
     (``json_lines``: one JSON object per message, ``{"topic": ..., "data": ...}``), and saves
     each depth frame as ``save_depth/depth_SEQUENCE.png`` (16-bit, millimetres). A message
-    that breaks the contract is reported on ``err`` and skipped.
+    that breaks the contract is reported on ``err`` (default stderr) and skipped; a frame
+    that cannot be saved is an error.
     """
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
     if not connect and not listen:
         raise TelemetryError("give at least one endpoint to connect to or listen on")
     if count is not None and count < 1:
@@ -339,7 +342,10 @@ def subscribe(
     if not prefix or any(c in prefix for c in "*$?#"):
         raise TelemetryError(f"bad prefix {prefix!r}: need a plain key expression like 'asternav'")
     if save_depth is not None:
-        save_depth.mkdir(parents=True, exist_ok=True)
+        try:
+            save_depth.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise TelemetryError(f"cannot create --save-depth folder: {error}") from error
 
     summary = Summary()
     # Zenoh calls back on its own threads; a bounded queue hands samples to this thread so
@@ -377,11 +383,19 @@ def subscribe(
             except queue.Empty:
                 continue
             try:
-                record = _handle(topic, payload, save_depth, summary)
+                record, frame = _decode(topic, payload)
             except TelemetryError as error:
                 summary.rejected += 1
                 print(f"asternav telemetry: skipped a message: {error}", file=err, flush=True)
                 continue
+            if frame is not None and save_depth is not None:
+                path = save_depth / f"depth_{frame.sequence:08d}.png"
+                try:
+                    write_png16(path, frame.depth_mm)
+                except OSError as error:
+                    raise TelemetryError(f"cannot save {path}: {error}") from error
+                summary.saved.append(path)
+                record["saved"] = str(path)
             summary.received[topic] += 1
             if json_lines:
                 print(json.dumps({"topic": topic, "data": record}), file=out, flush=True)
@@ -428,19 +442,12 @@ def _open_session(connect: Sequence[str], listen: Sequence[str]) -> Any:
         raise TelemetryError(f"cannot open a Zenoh session on {endpoints}: {err}") from err
 
 
-def _handle(
-    topic: str, payload: bytes, save_depth: Path | None, summary: Summary
-) -> dict[str, Any]:
-    """Decodes one message; a depth frame becomes a summary record (and a saved PNG)."""
+def _decode(topic: str, payload: bytes) -> tuple[dict[str, Any], DepthFrame | None]:
+    """Decodes one message into the record to print; a depth frame is summarised."""
     if topic != "depth":
-        return decode_json(payload, topic)
+        return decode_json(payload, topic), None
     frame = decode_depth(payload)
     valid = frame.depth_m > 0
-    saved = None
-    if save_depth is not None:
-        saved = save_depth / f"depth_{frame.sequence:08d}.png"
-        write_png16(saved, frame.depth_mm)
-        summary.saved.append(saved)
     return {
         "sequence": frame.sequence,
         "capture_time_unix_ns": frame.capture_time_unix_ns,
@@ -450,8 +457,8 @@ def _handle(
         "failsafe": frame.failsafe,
         "valid_fraction": float(valid.mean()),
         "median_depth_m": float(np.median(frame.depth_m[valid])) if valid.any() else None,
-        "saved": None if saved is None else str(saved),
-    }
+        "saved": None,
+    }, frame
 
 
 def _stats_line(stats: Mapping[str, Any]) -> str:
