@@ -170,9 +170,15 @@ def test_decode_rejects(payload: bytes, message: str) -> None:
         (np.full((1, 1), 65.6), np.ones((1, 1)), {}, "depth_m exceeds 65.535 m"),
         (np.ones((1, 1)), np.full((1, 1), math.nan), {}, "sigma_m has NaN or negative"),
         (np.ones((1, 1)), -np.ones((1, 1)), {}, "sigma_m has NaN or negative"),
-        (np.ones((1, 1)), np.ones((1, 1)), {"downsample": 0}, "downsample must be in 1..65535"),
-        (np.ones((1, 1)), np.ones((1, 1)), {"sequence": -1}, "sequence must be in 0.."),
-        (np.ones((1, 1)), np.ones((1, 1)), {"sequence": 2**64}, "sequence must be in 0.."),
+        (
+            np.ones((1, 1)),
+            np.ones((1, 1)),
+            {"downsample": 0},
+            "downsample must be an integer in 1..65535",
+        ),
+        (np.ones((1, 1)), np.ones((1, 1)), {"sequence": -1}, "sequence must be an integer in 0.."),
+        (np.ones((1, 1)), np.ones((1, 1)), {"sequence": 2**64}, "sequence must be an integer"),
+        (np.ones((1, 1)), np.ones((1, 1)), {"sequence": 1.5}, "sequence must be an integer"),
     ],
 )
 def test_encode_rejects(

@@ -148,14 +148,13 @@ def encode_depth(
     height, width = depth.shape
     if not (1 <= width <= _U16_MAX and 1 <= height <= _U16_MAX):
         raise TelemetryError(f"frame size {width}x{height} is outside 1..{_U16_MAX} per side")
-    for name, value, top in (
-        ("downsample", downsample, _U16_MAX),
-        ("sequence", sequence, _U64_MAX),
-        ("capture_time_unix_ns", capture_time_unix_ns, _U64_MAX),
+    for name, value, low, high in (
+        ("downsample", downsample, 1, _U16_MAX),
+        ("sequence", sequence, 0, _U64_MAX),
+        ("capture_time_unix_ns", capture_time_unix_ns, 0, _U64_MAX),
     ):
-        low = 1 if name == "downsample" else 0
-        if not low <= value <= top:
-            raise TelemetryError(f"{name} must be in {low}..{top}, got {value}")
+        if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+            raise TelemetryError(f"{name} must be an integer in {low}..{high}, got {value!r}")
     depth_mm = np.rint(np.where(np.isfinite(depth), depth, 0.0) * 1000.0)
     if (depth_mm < 0).any():
         raise TelemetryError("depth_m has negative values")
