@@ -29,6 +29,7 @@ __all__ = [
     "DEPTH_HEADER_LEN",
     "DEPTH_MAGIC",
     "DEPTH_VERSION",
+    "FRAME_MAGIC",
     "JSON_TOPICS",
     "TOPICS",
     "DepthFrame",
@@ -37,6 +38,7 @@ __all__ = [
     "decode_depth",
     "decode_json",
     "encode_depth",
+    "encode_frame",
     "subscribe",
     "write_png16",
 ]
@@ -46,6 +48,8 @@ DEPTH_VERSION = 1
 DEPTH_HEADER_LEN = 32
 _HEADER = struct.Struct("<4sHHHHHHQQ")
 _FLAG_FAILSAFE = 0x1
+FRAME_MAGIC = b"ANFR"
+_FRAME_F32 = 0
 _U16_MAX = 0xFFFF
 _U64_MAX = 2**64 - 1
 
@@ -177,6 +181,32 @@ def encode_depth(
     return header + depth_mm.astype("<u2").tobytes() + sigma_mm.astype("<u2").tobytes()
 
 
+def encode_frame(image: npt.ArrayLike, *, sequence: int, capture_time_unix_ns: int) -> bytes:
+    """Encodes a camera frame for the runtime's Zenoh camera (``ANFR``, f32 pixels).
+
+    ``image`` is ``[H, W]`` linear sensor values, exactly the generator's image; NaN and
+    infinite pixels are sent as they are (the runtime's fail-safe judges them).
+    """
+    pixels = np.asarray(image, dtype="<f4")
+    if pixels.ndim != 2:
+        raise TelemetryError(f"a frame must be a 2-D array, got shape {pixels.shape}")
+    height, width = pixels.shape
+    if not (1 <= width <= _U16_MAX and 1 <= height <= _U16_MAX):
+        raise TelemetryError(f"frame size {width}x{height} is outside 1..{_U16_MAX} per side")
+    header = _HEADER.pack(
+        FRAME_MAGIC,
+        DEPTH_VERSION,
+        DEPTH_HEADER_LEN,
+        width,
+        height,
+        _FRAME_F32,
+        0,
+        sequence,
+        capture_time_unix_ns,
+    )
+    return header + np.ascontiguousarray(pixels).tobytes()
+
+
 # A JSON schema is a mapping of required keys to: a type (int and float refuse bool; float
 # takes int, as JSON writers drop ".0"), a tuple of allowed strings, ``_OPTIONAL_STR`` or a
 # nested schema. Readers ignore keys they do not know (docs/telemetry.md).
@@ -197,7 +227,7 @@ _SCHEMAS: dict[str, Mapping[str, Any]] = {
         "armed": bool,
         "autopilot_link": ("never_seen", "alive", "lost"),
         "failsafe": _OPTIONAL_STR,
-        "camera": ("ok", "stalled", "reconnecting"),
+        "camera": ("starting", "ok", "stalled", "reconnecting"),
         "sending_setpoints": bool,
         "uptime_s": float,
     },

@@ -610,9 +610,7 @@ impl ControlStage {
             let failsafe = judge(self.health.state(), &plan, now, self.perception_timeout);
             if failsafe != holding {
                 match failsafe {
-                    Some(reason) => {
-                        tracing::warn!(reason = reason.name(), "fail-safe: holding (zero velocity)")
-                    }
+                    Some(reason) => tracing::warn!(reason = reason.name(), "fail-safe: holding"),
                     None => tracing::info!("perception healthy: following the planner"),
                 }
                 holding = failsafe;

@@ -397,7 +397,7 @@ mod tests {
         let thread = {
             let (health, running) = (health.clone(), running.clone());
             std::thread::spawn(move || {
-                run_capture(source, &config, &health, &mut input, &running, &|| {})
+                run_capture(source, &config, &health, &mut input, &running, &|| {});
             })
         };
         let deadline = Instant::now() + Duration::from_secs(5);
