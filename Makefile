@@ -10,17 +10,29 @@ APERTURES := coded open pinhole
 MODEL_RUN ?= runs/asternet-lite
 MODEL ?= models/asternet-lite.onnx
 
-.PHONY: help install run banks preview evaluate dataset bench model fig8 test test-rust test-python lint
+# The onboard runtime: its cargo features, its binaries, and the ONNX Runtime library the
+# PyPI wheel ships (found after `install`, hence `=`, evaluated when used).
+TARGET_DIR := $(or $(CARGO_TARGET_DIR),target)
+ONBOARD_FEATURES ?= onboard,v4l2
+ONBOARD := $(TARGET_DIR)/debug/asternav-onboard
+ONBOARD_RELEASE := $(TARGET_DIR)/release/asternav-onboard
+ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
+
+.PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly dataset bench \
+	bench-onboard model fig8 test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
 
-install: ## create the virtual environment and build and install asternav (Rust extension included)
+install: system-deps ## create the virtual environment and build and install asternav (Rust extension included)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check "maturin>=1.16,<2"
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-build-isolation -e '.[dev,train]'
 
-run: install banks preview evaluate ## install, then run the main job on its defaults
+system-deps: ## Debian packages the build needs (libclang-dev, for the V4L2 bindings)
+	@sh deploy/system-deps.sh
+
+run: install banks preview evaluate fly ## install, then run the main job on its defaults
 
 banks: ## simulate the default coded, open and pinhole banks and draw their contact sheets
 	@for aperture in $(APERTURES); do \
@@ -35,6 +47,15 @@ evaluate: ## evaluate the shipped AsterNet-lite on held-out frames of the coded 
 	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 64 --quiet \
 		--json $(OUT)/eval/asternet-lite.json --report $(OUT)/eval
 
+onboard: install ## build the onboard runtime, asternav-onboard (debug profile, as the tests use it)
+	cargo build -p asternav-core --features $(ONBOARD_FEATURES) --bin asternav-onboard --locked
+
+onboard-release: install ## build asternav-onboard optimised (benchmarks; deploy/README.md for the Jetson)
+	cargo build --release -p asternav-core --features $(ONBOARD_FEATURES) --bin asternav-onboard --locked
+
+fly: onboard ## the onboard loop on config/onboard.toml for 15 s against a simulated autopilot; out/onboard
+	$(BIN)/python py/bench/onboard_latency.py --binary $(ONBOARD) --seconds 15 --out $(OUT)/onboard
+
 dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out/data/synth-1k
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
 	$(BIN)/asternav generate --bank $(OUT)/banks/coded --count 1000 --out $(OUT)/data/synth-1k
@@ -43,6 +64,11 @@ bench: install ## benchmarks: generator vs NumPy Eq. 3, classical path vs OpenCV
 	$(BIN)/python py/bench/synth_vs_numpy.py --json $(OUT)/bench/synth.json
 	$(BIN)/python py/bench/bench_classic.py
 	$(BIN)/python py/bench/asternet_inference.py --json $(OUT)/bench/asternet_inference.json
+
+bench-onboard: onboard-release ## frame-to-setpoint latency, loop overhead and sustained rate of the release runtime
+	$(BIN)/python py/bench/onboard_latency.py --binary $(ONBOARD_RELEASE) --seconds 30 --out $(OUT)/bench/onboard
+	$(BIN)/python py/bench/onboard_latency.py --binary $(ONBOARD_RELEASE) --seconds 30 --camera-rate-hz 200 \
+		--out $(OUT)/bench/onboard-saturated
 
 model: install ## train, export and evaluate the lite model from scratch (about an hour on 2 cores)
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
@@ -71,14 +97,14 @@ test: install lint test-rust test-python ## install, then run every check and te
 
 lint: ## formatting and lints, Rust and Python
 	cargo fmt --all -- --check
-	cargo clippy --workspace --all-targets --locked -- -D warnings
+	cargo clippy --workspace --all-targets --locked --features asternav-core/onboard,asternav-core/v4l2 -- -D warnings
 	$(BIN)/ruff check py
 	$(BIN)/ruff format --check py
 	$(BIN)/mypy
 
-test-rust: ## Rust unit and integration tests of the core
-	cargo test -p asternav-core --locked
+test-rust: ## Rust unit and integration tests of the core, onboard runtime included
+	ORT_DYLIB_PATH=$(ORT_LIB) cargo test -p asternav-core --features $(ONBOARD_FEATURES) --locked
 
-test-python: ## pytest through the bindings
-	$(BIN)/python -m pytest
+test-python: onboard ## pytest through the bindings, and the onboard binary against real peers
+	ASTERNAV_ONBOARD=$(ONBOARD) $(BIN)/python -m pytest
 

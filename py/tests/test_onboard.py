@@ -264,13 +264,15 @@ def test_setpoints_follow_guided_and_armed_and_stop_when_the_autopilot_goes_quie
         assert len(window) >= 20, f"{len(window)} setpoints in 2 s is under 10 Hz"
         for setpoint in window:
             assert (setpoint.frame, setpoint.type_mask) == (BODY_OFFSET_NED, VELOCITY_ONLY)
-            assert all(math.isfinite(v) for v in (setpoint.vx_mps, setpoint.vy_mps, setpoint.vz_mps))
+            velocity = (setpoint.vx_mps, setpoint.vy_mps, setpoint.vz_mps)
+            assert all(math.isfinite(v) for v in velocity)
             assert 0.0 <= setpoint.vx_mps <= FORWARD_SPEED_MPS + 1e-6
             assert abs(setpoint.vy_mps) <= MAX_LATERAL_MPS + 1e-6
             assert abs(setpoint.vz_mps) <= MAX_VERTICAL_MPS + 1e-6
         assert first.time_s < window_start
         heartbeats = autopilot.companion_heartbeats()
-        assert heartbeats and heartbeats[-1].component == 191
+        assert heartbeats
+        assert heartbeats[-1].component == 191
 
         for leave, back in (
             (lambda: autopilot.set_mode("LOITER"), lambda: autopilot.set_mode("GUIDED")),
@@ -296,7 +298,8 @@ def test_setpoints_follow_guided_and_armed_and_stop_when_the_autopilot_goes_quie
         code, stderr = loop.stop(signal.SIGTERM)
         assert code == 0, stderr
         after = autopilot.setpoints(since=signalled)
-        assert after and is_hold(after[-1]), f"last setpoints after SIGTERM: {after[-3:]}"
+        assert after, "no setpoint after SIGTERM"
+        assert is_hold(after[-1]), f"last setpoints after SIGTERM: {after[-3:]}"
         assert "panicked" not in stderr
 
 
@@ -307,21 +310,23 @@ def test_telemetry_topics_decode(
     with FakeAutopilot(f"udpin:127.0.0.1:{port}", heartbeat_period_s=0.2):
         loop = start_loop(mavlink_port=port)
         telemetry = subscribe(loop)
-        stats = telemetry.latest(
-            "stats", START_TIMEOUT_S, lambda s: s["frames_inferred"] >= 10
-        )
+        stats = telemetry.latest("stats", START_TIMEOUT_S, lambda s: s["frames_inferred"] >= 10)
         assert stats["rates_hz"]["capture"] > 10.0
-        assert stats["latency_ms"]["frame_to_setpoint"]["p99"] >= stats["latency_ms"]["inference"]["p50"]
+        latency = stats["latency_ms"]
+        assert latency["frame_to_setpoint"]["p99"] >= latency["inference"]["p50"]
         state = telemetry.latest("state", 5.0, lambda s: s["sending_setpoints"])
         assert (state["mode"], state["armed"], state["failsafe"]) == ("GUIDED", True, None)
         command = telemetry.latest("cmd", 5.0, lambda c: c["sent"])
-        assert command["hold"] is False and command["sequence"] > 0
+        assert command["hold"] is False
+        assert command["sequence"] > 0
         assert 0.0 <= command["forward_mps"] <= FORWARD_SPEED_MPS + 1e-6
         depth = telemetry.latest("depth", 5.0, lambda d: d.sequence > 0)
         # 384x288 inference, published at a quarter of the resolution.
         assert (depth.depth_m.shape, depth.downsample) == ((72, 96), 4)
         valid = depth.depth_m[depth.depth_m > 0]
-        assert valid.size > 0 and valid.min() >= 0.4 and valid.max() <= 2.75
+        assert valid.size > 0
+        assert valid.min() >= 0.4
+        assert valid.max() <= 2.75
         assert (depth.sigma_m[depth.depth_m > 0] > 0).all()
         code, stderr = loop.stop()
         assert code == 0, stderr
@@ -331,7 +336,7 @@ def test_telemetry_topics_decode(
 def default_frames() -> np.ndarray:
     """Generator frames of the default coded bank (the shipped model's), 384x288."""
     bank = optics.simulate_bank("coded")
-    return data.generate_batch(bank, seed=7, start=0, count=8)["image"]
+    return data.generate_batch(bank, seed=7, start=0, count=8)["image"][:, 0]
 
 
 def publish_frames(session: Any, key: str, frames: np.ndarray, seconds: float) -> None:
@@ -375,7 +380,8 @@ def test_fail_safes_hold_on_a_stalled_camera_and_on_nan_frames(
         started = time.monotonic()
         publish_frames(telemetry.session, "sim/camera", nan_frames, 1.5)
         during = autopilot.setpoints(since=started + 0.1)
-        assert during and all(is_hold(s) for s in during)
+        assert during
+        assert all(is_hold(s) for s in during)
         state = telemetry.latest("state", 3.0, lambda s: s["failsafe"] is not None)
         assert state["failsafe"] in ("invalid_frame", "perception_stalled")
 
@@ -495,7 +501,8 @@ def test_bad_input_gets_one_clear_line_and_a_failure_exit(
     assert result.returncode == 1, (result.returncode, result.stderr)
     assert "panicked" not in result.stderr
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith("asternav-onboard: error:") and expected in last, result.stderr
+    assert last.startswith("asternav-onboard: error:"), result.stderr
+    assert expected in last, result.stderr
 
 
 def test_check_accepts_the_default_config() -> None:

@@ -69,7 +69,7 @@ STATS: dict[str, Any] = {
     "rates_hz": {"capture": 20.0, "inference": 19.8, "control": 50},
     "latency_ms": {
         name: {"p50": 1.5, "p99": 4.25}
-        for name in ("inference", "planner", "frame_to_setpoint", "loop_overhead")
+        for name in ("frame_wait", "inference", "planner", "frame_to_setpoint", "loop_overhead")
     },
 }
 STATE: dict[str, Any] = {

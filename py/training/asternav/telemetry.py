@@ -240,6 +240,7 @@ _SCHEMAS: dict[str, Mapping[str, Any]] = {
         "missed_ticks": int,
         "rates_hz": {"capture": float, "inference": float, "control": float},
         "latency_ms": {
+            "frame_wait": _PERCENTILES,
             "inference": _PERCENTILES,
             "planner": _PERCENTILES,
             "frame_to_setpoint": _PERCENTILES,

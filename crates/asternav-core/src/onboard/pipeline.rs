@@ -105,6 +105,8 @@ pub struct PlanMessage {
     pub command: VelocityCommand,
     /// Perception judged this frame unusable.
     pub failure: Option<Failsafe>,
+    /// Capture to the backend starting on the frame, ms.
+    pub frame_wait_ms: f32,
     /// Backend time, ms.
     pub inference_ms: f32,
     /// Planner time, ms.
@@ -121,6 +123,7 @@ impl PlanMessage {
             stamp: Stamp::none(),
             command: VelocityCommand::HOLD,
             failure: None,
+            frame_wait_ms: 0.0,
             inference_ms: 0.0,
             planner_ms: 0.0,
             obstacle_cm: [u16::MAX; 72],
@@ -501,6 +504,10 @@ impl InferenceStage {
             message.stamp = stamp;
             message.command = command;
             message.failure = failure;
+            message.frame_wait_ms = started
+                .saturating_duration_since(stamp.captured_at)
+                .as_secs_f32()
+                * 1e3;
             message.inference_ms = (inferred_at - started).as_secs_f32() * 1e3;
             message.planner_ms = (planned_at - inferred_at).as_secs_f32() * 1e3;
             if let Some(hfov_rad) = self.obstacles {
@@ -558,6 +565,7 @@ struct ControlStage {
 struct ControlBook {
     ticks: u64,
     missed: u64,
+    frame_wait: LatencyWindow,
     inference: LatencyWindow,
     planner: LatencyWindow,
     frame_to_setpoint: LatencyWindow,
@@ -574,6 +582,7 @@ impl ControlStage {
         let mut book = ControlBook {
             ticks: 0,
             missed: 0,
+            frame_wait: LatencyWindow::new(window),
             inference: LatencyWindow::new(window),
             planner: LatencyWindow::new(window),
             frame_to_setpoint: LatencyWindow::new(window),
@@ -604,6 +613,7 @@ impl ControlStage {
             // A fresh plan stands in for this tick; the next one is a period later.
             next_tick = now + period;
             if fresh {
+                book.frame_wait.record(plan.frame_wait_ms);
                 book.inference.record(plan.inference_ms);
                 book.planner.record(plan.planner_ms);
             }
@@ -714,6 +724,7 @@ impl ControlStage {
                 control: (book.ticks - t0) as f32 / elapsed,
             },
             latency_ms: StageLatencies {
+                frame_wait: book.frame_wait.percentiles(),
                 inference: book.inference.percentiles(),
                 planner: book.planner.percentiles(),
                 frame_to_setpoint: book.frame_to_setpoint.percentiles(),

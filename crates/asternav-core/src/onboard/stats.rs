@@ -80,13 +80,17 @@ impl LatencyWindow {
 /// Per-stage latencies of the loop, ms.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct StageLatencies {
+    /// Capture to the backend starting on the frame: the handoff, plus the rest of the
+    /// previous frame's inference when a frame lands while the backend is busy.
+    pub frame_wait: Percentiles,
     /// The backend (AsterNet or DoG) on one frame.
     pub inference: Percentiles,
     /// The planner on one depth map.
     pub planner: Percentiles,
     /// Capture to the setpoint leaving on MAVLink.
     pub frame_to_setpoint: Percentiles,
-    /// Frame to setpoint minus inference: handoffs, planner, waiting and sending.
+    /// Frame to setpoint minus the frame's wait and inference: the planner, the handoff to
+    /// the control stage and the MAVLink send.
     pub loop_overhead: Percentiles,
 }
 
