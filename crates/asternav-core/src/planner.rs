@@ -12,6 +12,16 @@
 //! - **Foreground mask** (the classical DoG path): when the central window holds
 //!   foreground, steer toward the centroid of the largest free region (PeAR's rule).
 //!
+//! The push alone has a blind spot: a centred, symmetric obstacle pushes equally both ways
+//! and cancels. So in depth mode, when the central window is blocked and the push is weaker
+//! than [`WEAK_DODGE_SHARE`] of the limits, the planner steers by PeAR's rule too, over the
+//! pixels seen beyond Z_F. Whenever it steers by free space (either mode) and that steer is
+//! weak as well, it sidesteps at least that share of `max_lateral_mps` toward the free
+//! centroid's side, to the right on an exact tie, so no scene leaves it creeping straight
+//! into an obstacle. With the centre blocked and no free pixel at all, or foreground in the
+//! central window nearer than `brake_distance_m`, the forward speed is zero: it hovers and
+//! dodges only.
+//!
 //! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
 //! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
 //! clamped (keeping its direction), low-pass filtered and rate limited, in that order, so
@@ -179,8 +189,13 @@ pub struct PlannerConfig {
     /// Side of the central window as a share of each image side, (0, 1].
     pub central_window_fraction: f64,
     /// Share of the cruise speed kept when foreground fills the central window, [0, 1]; the
-    /// speed falls linearly with the window's foreground share.
+    /// speed falls linearly with the window's foreground share. It does not apply while
+    /// braking (see `brake_distance_m`), when the forward speed is zero.
     pub blocked_speed_fraction: f64,
+    /// Depth mode: foreground in a blocked central window whose cautious depth is nearer
+    /// than this stops the forward motion (hover and dodge only), m, (0, foreground_depth_m].
+    /// The default 0.4 m is about two of the paper's 210 mm drones.
+    pub brake_distance_m: f64,
 }
 
 impl Default for PlannerConfig {
@@ -199,6 +214,7 @@ impl Default for PlannerConfig {
             min_foreground_fraction: 0.002,
             central_window_fraction: 0.4,
             blocked_speed_fraction: 0.25,
+            brake_distance_m: 0.4,
         }
     }
 }
@@ -322,6 +338,12 @@ impl PlannerConfig {
                 Closed(0.0),
                 Closed(1.0),
             ),
+            (
+                "brake_distance_m",
+                self.brake_distance_m,
+                Open(0.0),
+                Closed(self.foreground_depth_m),
+            ),
         ];
         // NaN fails every comparison, so it is reported like any other out-of-range value.
         for (name, value, low, high) in checks {
@@ -389,6 +411,14 @@ pub struct Plan {
     pub nearest_foreground_m: Option<f32>,
 }
 
+/// A dodge weaker than this share of its limits (the larger of |right| / `max_lateral_mps`
+/// and |down| / `max_vertical_mps`) is too weak to clear a blocked centre. At the default
+/// limits that is 0.1 m/s sideways: over 1 m of approach at the blocked 0.125 m/s, 0.8 m
+/// of sidestep, enough to clear a pole and the drone's 0.1 m radius, after which the
+/// obstacle is off-centre and the push takes over. Stronger dodges are left to the push,
+/// which weighs depth.
+pub const WEAK_DODGE_SHARE: f64 = 0.1;
+
 /// What one frame's input says, before the limits.
 struct Scene {
     foreground_pixels: usize,
@@ -396,10 +426,20 @@ struct Scene {
     /// (right, down) dodge per m/s of cruise, before the speck filter and clamps.
     dodge: [f64; 2],
     nearest_m: Option<f64>,
+    /// Forward speed zero: the centre is blocked with no free space, or blocked too near.
+    brake: bool,
+}
+
+/// The cautious depth of a valid pixel (depth finite and > 0, sigma finite and ≥ 0), m;
+/// `None` for an invalid one, which is neither foreground nor free.
+fn cautious_depth_m(depth_m: f32, sigma_m: f32, caution_sigmas: f64) -> Option<f64> {
+    let (depth_m, sigma_m) = (f64::from(depth_m), f64::from(sigma_m));
+    let valid = depth_m.is_finite() && depth_m > 0.0 && sigma_m.is_finite() && sigma_m >= 0.0;
+    valid.then_some(depth_m - caution_sigmas * sigma_m)
 }
 
 /// The potential-field planner. It keeps its scratch buffers and its last command, so a
-/// planner allocates nothing per frame after its first foreground-mode frame.
+/// planner allocates nothing per frame after its first free-space search.
 #[derive(Debug, Clone)]
 pub struct Planner {
     config: PlannerConfig,
@@ -410,9 +450,9 @@ pub struct Planner {
     row_slope: Vec<f64>,
     central_rows: std::ops::Range<usize>,
     central_columns: std::ops::Range<usize>,
-    /// Foreground mode: free-region label per pixel (0 = not yet visited).
+    /// Free-space search: free-region label per pixel (0 = not yet visited).
     labels: Vec<u32>,
-    /// Foreground mode: flood-fill stack; each pixel enters it at most once.
+    /// Free-space search: flood-fill stack; each pixel enters it at most once.
     stack: Vec<usize>,
     /// The last command, FRD m/s.
     previous_frd: [f64; 3],
@@ -523,29 +563,48 @@ impl Planner {
         self.central_rows.contains(&row) && self.central_columns.contains(&column)
     }
 
-    fn depth_scene(&self, map: &DepthMap) -> Scene {
+    /// Whether the way ahead is blocked: the central window holds foreground beyond specks.
+    fn is_blocked(&self, central_pixels: usize) -> bool {
+        central_pixels > 0
+            && self.central_fraction(central_pixels) >= self.config.min_foreground_fraction
+    }
+
+    /// The larger of |right| / `max_lateral_mps` and |down| / `max_vertical_mps` for a dodge
+    /// given per m/s of cruise: above 1 the dodge exceeds a limit.
+    fn limit_share(&self, dodge: [f64; 2]) -> f64 {
+        let config = &self.config;
+        let [right, down] = dodge.map(|d| (d * config.forward_speed_mps).abs());
+        (right / config.max_lateral_mps).max(down / config.max_vertical_mps)
+    }
+
+    fn depth_scene(&mut self, map: &DepthMap) -> Scene {
         let config = &self.config;
         let mut scene = Scene {
             foreground_pixels: 0,
             central_pixels: 0,
             dodge: [0.0; 2],
             nearest_m: None,
+            brake: false,
         };
+        let mut free_pixels = 0usize;
+        let mut nearest_central_m = f64::INFINITY;
         let mut push = [0.0f64; 2];
         let rows = map.depth_m.rows().into_iter().zip(map.sigma_m.rows());
         for (row, (depths, sigmas)) in rows.enumerate() {
             for (column, (&depth_m, &sigma_m)) in depths.iter().zip(sigmas).enumerate() {
-                let (depth_m, sigma_m) = (f64::from(depth_m), f64::from(sigma_m));
-                let valid = depth_m.is_finite() && depth_m > 0.0 && sigma_m.is_finite();
-                if !valid || sigma_m < 0.0 {
+                let Some(cautious_m) = cautious_depth_m(depth_m, sigma_m, config.caution_sigmas)
+                else {
                     continue;
-                }
-                let cautious_m = depth_m - config.caution_sigmas * sigma_m;
+                };
                 if cautious_m >= config.foreground_depth_m {
+                    free_pixels += 1;
                     continue;
                 }
                 scene.foreground_pixels += 1;
-                scene.central_pixels += usize::from(self.is_central(row, column));
+                if self.is_central(row, column) {
+                    scene.central_pixels += 1;
+                    nearest_central_m = nearest_central_m.min(cautious_m);
+                }
                 let z_m = cautious_m.max(config.min_range_m);
                 scene.nearest_m = Some(scene.nearest_m.map_or(z_m, |n: f64| n.min(z_m)));
                 // The push of point p = z·(x/z, y/z, 1) is −(p/z)/z²: depth rather than range
@@ -559,6 +618,24 @@ impl Planner {
         }
         let pixels = map.depth_m.len() as f64;
         scene.dodge = push.map(|p| config.repulsive_gain_m2 * p / pixels);
+        if !self.is_blocked(scene.central_pixels) {
+            return scene;
+        }
+        // The brake test uses the cautious depth before the min_range_m floor, which exists
+        // to bound the push, not to hide how near the obstacle is.
+        scene.brake = free_pixels == 0 || nearest_central_m < config.brake_distance_m;
+        if free_pixels > 0 && self.limit_share(scene.dodge) < WEAK_DODGE_SHARE {
+            let (caution_sigmas, foreground_depth_m) =
+                (config.caution_sigmas, config.foreground_depth_m);
+            let free = |row: usize, column: usize| {
+                let (depth_m, sigma_m) = (map.depth_m[[row, column]], map.sigma_m[[row, column]]);
+                cautious_depth_m(depth_m, sigma_m, caution_sigmas)
+                    .is_some_and(|z_m| z_m >= foreground_depth_m)
+            };
+            if let Some(dodge) = self.free_space_dodge(free) {
+                scene.dodge = dodge;
+            }
+        }
         scene
     }
 
@@ -576,26 +653,48 @@ impl Planner {
             central_pixels,
             dodge: [0.0; 2],
             nearest_m: None,
+            brake: false,
         };
         // PeAR steers only when the way ahead is blocked.
-        let blocked = central_pixels > 0
-            && self.central_fraction(central_pixels) >= self.config.min_foreground_fraction;
-        if blocked && let Some((row, column)) = self.largest_free_centroid(mask) {
-            let gain = self.config.free_space_gain;
-            let intrinsics = &self.intrinsics;
-            scene.dodge = [
-                gain * (column - intrinsics.cx_px) / intrinsics.fx_px,
-                gain * (row - intrinsics.cy_px) / intrinsics.fy_px,
-            ];
+        if self.is_blocked(central_pixels) {
+            match self.free_space_dodge(|row, column| !mask[[row, column]]) {
+                Some(dodge) => scene.dodge = dodge,
+                None => scene.brake = true,
+            }
         }
         scene
     }
 
-    /// The (row, column) centroid of the largest 4-connected background region, or `None`
-    /// when the whole frame is foreground. Ties go to the region found first in raster
-    /// order.
-    fn largest_free_centroid(&mut self, mask: &ArrayView2<'_, bool>) -> Option<(f64, f64)> {
-        let (height, width) = mask.dim();
+    /// PeAR's steer, per m/s of cruise: toward the centroid of the largest free region, its
+    /// image offset ((u − c_x)/f_x, (v − c_y)/f_y) times `free_space_gain`. A steer weaker
+    /// than [`WEAK_DODGE_SHARE`] gets that share of `max_lateral_mps` sideways, on the
+    /// centroid's side (right when it is exactly centred), keeping its vertical part.
+    /// `None` when no pixel is free.
+    fn free_space_dodge(&mut self, is_free: impl Fn(usize, usize) -> bool) -> Option<[f64; 2]> {
+        let (row, column) = self.largest_free_centroid(is_free)?;
+        let gain = self.config.free_space_gain;
+        let intrinsics = &self.intrinsics;
+        let mut dodge = [
+            gain * (column - intrinsics.cx_px) / intrinsics.fx_px,
+            gain * (row - intrinsics.cy_px) / intrinsics.fy_px,
+        ];
+        if self.limit_share(dodge) < WEAK_DODGE_SHARE {
+            let config = &self.config;
+            let sidestep = WEAK_DODGE_SHARE * config.max_lateral_mps / config.forward_speed_mps;
+            dodge[0] = if dodge[0] < 0.0 { -sidestep } else { sidestep };
+        }
+        Some(dodge)
+    }
+
+    /// The (row, column) centroid of the largest 4-connected region of pixels where
+    /// `is_free(row, column)`, or `None` when no pixel is free. Of regions of equal size the
+    /// one whose centroid lies farthest right wins (then the first in raster order), so a
+    /// mirror-symmetric scene is dodged to the right, the same way every frame.
+    fn largest_free_centroid(
+        &mut self,
+        is_free: impl Fn(usize, usize) -> bool,
+    ) -> Option<(f64, f64)> {
+        let (height, width) = (self.intrinsics.height_px, self.intrinsics.width_px);
         self.labels.clear();
         self.labels.resize(height * width, 0);
         self.stack.clear();
@@ -603,7 +702,7 @@ impl Planner {
         let mut best: Option<(usize, f64, f64)> = None;
         let mut label = 0u32;
         for start in 0..height * width {
-            if self.labels[start] != 0 || mask[[start / width, start % width]] {
+            if self.labels[start] != 0 || !is_free(start / width, start % width) {
                 continue;
             }
             label += 1;
@@ -622,42 +721,47 @@ impl Planner {
                     (column + 1 < width).then(|| pixel + 1),
                 ];
                 for next in neighbours.into_iter().flatten() {
-                    if self.labels[next] == 0 && !mask[[next / width, next % width]] {
+                    if self.labels[next] == 0 && is_free(next / width, next % width) {
                         self.labels[next] = label;
                         self.stack.push(next);
                     }
                 }
             }
-            if best.is_none_or(|(best_count, _, _)| count > best_count) {
+            // Sums of integer columns are exact, so equal sizes compare centroids exactly.
+            let better = best.is_none_or(|(best_count, _, best_column_sum)| {
+                count > best_count || (count == best_count && column_sum > best_column_sum)
+            });
+            if better {
                 best = Some((count, row_sum, column_sum));
             }
         }
         best.map(|(count, row_sum, column_sum)| (row_sum / count as f64, column_sum / count as f64))
     }
 
-    /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre, plus
-    /// the dodge scaled down as a whole (keeping its direction) to fit the lateral and
-    /// vertical limits.
+    /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre (zero
+    /// when braking), plus the dodge scaled down as a whole (keeping its direction) to fit
+    /// the lateral and vertical limits.
     fn target(&self, scene: &Scene) -> [f64; 3] {
         let config = &self.config;
         let pixels = (self.intrinsics.width_px * self.intrinsics.height_px) as f64;
+        let central = if self.is_blocked(scene.central_pixels) {
+            self.central_fraction(scene.central_pixels)
+        } else {
+            0.0
+        };
+        let forward_mps = if scene.brake {
+            0.0
+        } else {
+            config.forward_speed_mps * (1.0 - (1.0 - config.blocked_speed_fraction) * central)
+        };
         let speck = config.min_foreground_fraction;
-        let central = self.central_fraction(scene.central_pixels);
-        let central = if central >= speck { central } else { 0.0 };
-        let forward_mps =
-            config.forward_speed_mps * (1.0 - (1.0 - config.blocked_speed_fraction) * central);
         if (scene.foreground_pixels as f64 / pixels) < speck || scene.foreground_pixels == 0 {
             return [forward_mps, 0.0, 0.0];
         }
-        let [right, down] = scene.dodge.map(|d| d * config.forward_speed_mps);
-        let mut scale = 1.0f64;
-        if right.abs() > config.max_lateral_mps {
-            scale = scale.min(config.max_lateral_mps / right.abs());
-        }
-        if down.abs() > config.max_vertical_mps {
-            scale = scale.min(config.max_vertical_mps / down.abs());
-        }
-        [forward_mps, right * scale, down * scale]
+        let share = self.limit_share(scene.dodge);
+        let scale = if share > 1.0 { share.recip() } else { 1.0 };
+        let [right, down] = scene.dodge.map(|d| d * config.forward_speed_mps * scale);
+        [forward_mps, right, down]
     }
 
     /// First-order low-pass toward `target`, then at most `max_accel_mps2 · dt_s` of change

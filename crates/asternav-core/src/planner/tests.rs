@@ -226,6 +226,16 @@ fn mirror_symmetric_scenes_do_not_dodge_sideways() {
 
 #[test]
 fn mirroring_a_scene_negates_the_lateral_command() {
+    // At the default gain these scenes push hard (a sixth of the limits or more); at a gain
+    // of 0.5 the push is under 0.05 of them, so the planner steers by the largest free
+    // region, a dodge of at least WEAK_DODGE_SHARE of the limits. Random scenes have
+    // no exact tie between free regions and no free centroid exactly on c_x, the only cases
+    // where a scene and its mirror are both dodged right (see
+    // centred_symmetric_obstacles_are_dodged_right).
+    let weak_push = PlannerConfig {
+        repulsive_gain_m2: 0.5,
+        ..PlannerConfig::default()
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     for _ in 0..20 {
         let depth_m = Array2::from_shape_simple_fn((48, 64), || rng.random_range(0.3f32..3.0));
@@ -238,16 +248,25 @@ fn mirroring_a_scene_negates_the_lateral_command() {
             depth_m: depth_m.slice(s![.., ..;-1]).to_owned(),
             sigma_m: sigma_m.slice(s![.., ..;-1]).to_owned(),
         };
-        let (a, b) = (plan_depth(&scene), plan_depth(&mirrored));
-        for (a, b) in [(a.target, b.target), (a.command, b.command)] {
-            assert!((a.right_mps + b.right_mps).abs() <= 1e-5, "{a:?} {b:?}");
-            assert!((a.down_mps - b.down_mps).abs() <= 1e-5, "{a:?} {b:?}");
-            assert!((a.forward_mps - b.forward_mps).abs() <= 1e-5, "{a:?} {b:?}");
+        for (config, min_share) in [(PlannerConfig::default(), 0.0), (weak_push.clone(), 0.1)] {
+            let plan = |map: &DepthMap| {
+                let mut planner = Planner::new(config.clone(), intrinsics()).unwrap();
+                planner.plan(PlannerInput::Depth(map), 0.05).unwrap()
+            };
+            let (a, b) = (plan(&scene), plan(&mirrored));
+            for (a, b) in [(a.target, b.target), (a.command, b.command)] {
+                assert!((a.right_mps + b.right_mps).abs() <= 1e-5, "{a:?} {b:?}");
+                assert!((a.down_mps - b.down_mps).abs() <= 1e-5, "{a:?} {b:?}");
+                assert!((a.forward_mps - b.forward_mps).abs() <= 1e-5, "{a:?} {b:?}");
+            }
+            assert!(
+                a.target.right_mps.abs() > 1e-4,
+                "scene too symmetric to test: {a:?}"
+            );
+            let share = f64::from(a.target.right_mps.abs() / 1.0)
+                .max(f64::from(a.target.down_mps.abs() / 0.5));
+            assert!(share >= min_share - 1e-6, "{share} {a:?}");
         }
-        assert!(
-            a.target.right_mps.abs() > 1e-4,
-            "scene too symmetric to test: {a:?}"
-        );
     }
 }
 
@@ -283,8 +302,8 @@ fn uncertainty_makes_the_planner_more_cautious() {
     let unsure = plan_depth(&depth_map(depth.clone(), 0.5));
     assert_eq!(unsure.foreground_fraction, 1.0);
     assert_eq!(unsure.nearest_foreground_m, Some(1.0));
-    // A blocked centre keeps a quarter of the cruise speed.
-    assert!(close(unsure.target.forward_mps, 0.125, 1e-6), "{unsure:?}");
+    // Nothing is free any more, so the planner stops instead of creeping on.
+    assert_eq!(unsure.target.forward_mps, 0.0, "{unsure:?}");
 
     let config = PlannerConfig {
         caution_sigmas: 0.0,
@@ -402,6 +421,13 @@ fn config_errors_name_the_key_and_its_range() {
                 ..d()
             },
         ),
+        (
+            "brake_distance_m",
+            PlannerConfig {
+                brake_distance_m: 0.0,
+                ..d()
+            },
+        ),
     ];
     for (key, config) in cases {
         let err = config.validate().unwrap_err();
@@ -418,6 +444,14 @@ fn config_errors_name_the_key_and_its_range() {
     .validate()
     .unwrap_err();
     assert!(err.to_string().contains("[0, 1), got 1"), "{err}");
+    // The brake distance cannot lie beyond the foreground depth that defines foreground.
+    let err = PlannerConfig {
+        brake_distance_m: 1.3,
+        ..PlannerConfig::default()
+    }
+    .validate()
+    .unwrap_err();
+    assert!(err.to_string().contains("(0, 1.25], got 1.3"), "{err}");
     assert_eq!(PlannerConfig::default().validate(), Ok(()));
 }
 
@@ -520,7 +554,7 @@ fn foreground_mode_picks_the_largest_free_region() {
 }
 
 #[test]
-fn foreground_mode_flies_on_when_the_centre_is_clear_and_slows_when_all_is_blocked() {
+fn foreground_mode_flies_on_when_the_centre_is_clear_and_stops_when_all_is_blocked() {
     let mut mask = Array2::from_elem((48, 64), false);
     // Foreground outside the central window (columns 19..45) is no reason to dodge.
     mask.slice_mut(s![.., ..8]).fill(true);
@@ -533,7 +567,108 @@ fn foreground_mode_flies_on_when_the_centre_is_clear_and_slows_when_all_is_block
             down_mps: 0.0
         }
     );
+    // No free region anywhere: hover rather than creep on at blocked_speed_fraction.
     let plan = plan_mask(PlannerConfig::default(), &Array2::from_elem((48, 64), true));
-    assert!(close(plan.target.forward_mps, 0.125, 1e-6), "{plan:?}");
-    assert_eq!((plan.target.right_mps, plan.target.down_mps), (0.0, 0.0));
+    assert_eq!(plan.target, VelocityCommand::HOLD, "{plan:?}");
+}
+
+/// A pole over `columns` of every row at 1 m, the rest open at 3 m.
+fn pole_scene(columns: std::ops::Range<usize>) -> DepthMap {
+    let mut depth = open_scene();
+    depth.slice_mut(s![.., columns]).fill(1.0);
+    depth_map(depth, 0.0)
+}
+
+#[test]
+fn a_centred_pole_is_dodged_toward_the_wider_free_side() {
+    // Columns 30..38 leave 30 free columns on the left and 26 on the right. The push is
+    // per row Σ (u − 31.5)/100 = 0.16 to the left, 48 rows over 3072 px, times the gain 20
+    // and 0.5 m/s: 0.025 m/s, under a tenth of the 1 m/s limit, too weak to clear the pole.
+    let plan = plan_depth(&pole_scene(30..38));
+    // So it steers to the left region's centroid, column 14.5: slope −0.17, times the free-
+    // space gain 10 and 0.5 m/s.
+    assert!(close(plan.target.right_mps, -0.85, 1e-6), "{plan:?}");
+    assert!(plan.target.down_mps.abs() < 1e-9, "{plan:?}");
+    // 8 of the central window's 26 columns are blocked, at 1 m: beyond the brake distance.
+    let forward = 0.5 * (1.0 - 0.75 * 8.0 / 26.0);
+    assert!(close(plan.target.forward_mps, forward, 1e-6), "{plan:?}");
+    assert!(plan.command.right_mps < 0.0, "{plan:?}");
+
+    // Its mirror image, columns 26..34, goes the other way.
+    let plan = plan_depth(&pole_scene(26..34));
+    assert!(close(plan.target.right_mps, 0.85, 1e-6), "{plan:?}");
+
+    // A pole off to the side pushes hard enough by itself: the push, not the free-space
+    // steer. Columns 40..48: Σ (u − 31.5)/100 = 0.96 per row, times 48 / 3072 · 20 · 0.5.
+    let plan = plan_depth(&pole_scene(40..48));
+    assert!(close(plan.target.right_mps, -0.15, 1e-6), "{plan:?}");
+}
+
+#[test]
+fn centred_symmetric_obstacles_are_dodged_right() {
+    // Columns 28..36 leave 28 free columns on each side: an exact tie, which goes to the
+    // right region, centroid column 49.5: slope 0.18, times 10 and 0.5 m/s.
+    let pole = pole_scene(28..36);
+    let plan = plan_depth(&pole);
+    assert!(close(plan.target.right_mps, 0.9, 1e-6), "{plan:?}");
+    // The foreground mode shares the rule and the tie-break.
+    let mask = pole.depth_m.mapv(|z| z < 1.25);
+    let plan = plan_mask(PlannerConfig::default(), &mask);
+    assert!(close(plan.target.right_mps, 0.9, 1e-6), "{plan:?}");
+
+    // A box centred in both axes (rows 14..34, columns 22..42) leaves one ring of free
+    // space, centred too: no side to steer to, so it sidesteps right at a tenth of the
+    // 1 m/s lateral limit.
+    let mut depth = open_scene();
+    depth.slice_mut(s![14..34, 22..42]).fill(1.0);
+    let plan = plan_depth(&depth_map(depth, 0.0));
+    assert!(close(plan.target.right_mps, 0.1, 1e-7), "{plan:?}");
+    assert!(plan.target.down_mps.abs() < 1e-9, "{plan:?}");
+    // The box covers 20 of the central window's 26 columns and all its rows 14..33.
+    let forward = 0.5 * (1.0 - 0.75 * 20.0 / 26.0);
+    assert!(close(plan.target.forward_mps, forward, 1e-6), "{plan:?}");
+}
+
+#[test]
+fn a_wall_over_the_whole_view_stops_the_drone() {
+    let plan = plan_depth(&depth_map(Array2::from_elem((48, 64), 0.8), 0.0));
+    assert_eq!(plan.foreground_fraction, 1.0);
+    assert_eq!(plan.nearest_foreground_m, Some(0.8));
+    assert_eq!(plan.target.forward_mps, 0.0, "{plan:?}");
+    // A uniform wall pushes evenly both ways, and there is no free region to steer to.
+    assert!(plan.target.right_mps.abs() < 1e-9, "{plan:?}");
+    assert!(plan.target.down_mps.abs() < 1e-9, "{plan:?}");
+    // From hover the command stays at hover.
+    assert_eq!(plan.command.forward_mps, 0.0, "{plan:?}");
+}
+
+#[test]
+fn foreground_nearer_than_the_brake_distance_stops_forward_motion_but_not_the_dodge() {
+    let left_half = |depth_m: f32, sigma_m: f32| {
+        let mut depth = open_scene();
+        depth.slice_mut(s![.., ..32]).fill(depth_m);
+        depth_map(depth, sigma_m)
+    };
+    // At 0.3 m the push right is 5.12 · 48 / 0.09 / 3072 · 20 · 0.5 = 8.9 m/s, clamped to
+    // the 1 m/s limit; 0.3 m is inside the 0.4 m brake distance.
+    let plan = plan_depth(&left_half(0.3, 0.0));
+    assert_eq!(plan.target.forward_mps, 0.0, "{plan:?}");
+    assert!(close(plan.target.right_mps, 1.0, 1e-6), "{plan:?}");
+    // From hover the first command moves right at the rate limit, 2 m/s² · 0.05 s.
+    assert_eq!(plan.command.forward_mps, 0.0, "{plan:?}");
+    assert!(close(plan.command.right_mps, 0.1, 1e-6), "{plan:?}");
+
+    // At 0.5 m it flies on, slowed by the half-blocked window as before.
+    let plan = plan_depth(&left_half(0.5, 0.0));
+    assert!(close(plan.target.forward_mps, 0.3125, 1e-6), "{plan:?}");
+    // 0.45 m with 0.1 m of sigma is 0.35 m cautiously: it brakes.
+    let plan = plan_depth(&left_half(0.45, 0.1));
+    assert_eq!(plan.target.forward_mps, 0.0, "{plan:?}");
+
+    // Near foreground outside the central window (columns 19..45) does not brake.
+    let mut depth = open_scene();
+    depth.slice_mut(s![.., ..10]).fill(0.3);
+    let plan = plan_depth(&depth_map(depth, 0.0));
+    assert_eq!(plan.target.forward_mps, 0.5, "{plan:?}");
+    assert!(plan.target.right_mps > 0.0, "{plan:?}");
 }
