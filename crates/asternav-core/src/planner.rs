@@ -189,8 +189,8 @@ pub struct PlannerConfig {
     /// Side of the central window as a share of each image side, (0, 1].
     pub central_window_fraction: f64,
     /// Share of the cruise speed kept when foreground fills the central window, [0, 1]; the
-    /// speed falls linearly with the window's foreground share. It does not apply while
-    /// braking (see `brake_distance_m`), when the forward speed is zero.
+    /// speed falls linearly with the window's foreground share. When the planner brakes (no
+    /// free pixel in view, or foreground within `brake_distance_m`) the speed is zero instead.
     pub blocked_speed_fraction: f64,
     /// Depth mode: foreground in a blocked central window whose cautious depth is nearer
     /// than this stops the forward motion (hover and dodge only), m, (0, foreground_depth_m].
