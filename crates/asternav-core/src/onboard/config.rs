@@ -569,6 +569,18 @@ mod tests {
             config, expected,
             "config/onboard.toml and the code's defaults disagree"
         );
+        // And it documents every key that has a default (the optional ones are commented out).
+        let written: toml::Table =
+            toml::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        let defaults = toml::Table::try_from(OnboardConfig::default()).unwrap();
+        for (section, keys) in &defaults {
+            for key in keys.as_table().unwrap().keys() {
+                assert!(
+                    written.get(section).and_then(|s| s.get(key)).is_some(),
+                    "config/onboard.toml lacks [{section}] {key}"
+                );
+            }
+        }
     }
 
     #[test]
