@@ -303,12 +303,12 @@ def test_setpoints_follow_guided_and_armed_and_stop_when_the_autopilot_goes_quie
         assert "panicked" not in stderr
 
 
-def test_telemetry_topics_decode(
+def test_telemetry_topics_decode_and_obstacle_distance_goes_out(
     start_loop: Callable[..., Loop], subscribe: Callable[[Loop], Subscriber]
 ) -> None:
     port = free_port(socket.SOCK_DGRAM)
-    with FakeAutopilot(f"udpin:127.0.0.1:{port}", heartbeat_period_s=0.2):
-        loop = start_loop(mavlink_port=port)
+    with FakeAutopilot(f"udpin:127.0.0.1:{port}", heartbeat_period_s=0.2) as autopilot:
+        loop = start_loop(mavlink_port=port, mavlink={"send_obstacle_distance": True})
         telemetry = subscribe(loop)
         stats = telemetry.latest("stats", START_TIMEOUT_S, lambda s: s["frames_inferred"] >= 10)
         assert stats["rates_hz"]["capture"] > 10.0
@@ -328,6 +328,31 @@ def test_telemetry_topics_decode(
         assert valid.min() >= 0.4
         assert valid.max() <= 2.75
         assert (depth.sigma_m[depth.depth_m > 0] > 0).all()
+        obstacles = autopilot.obstacle_distances()
+        assert obstacles, "no OBSTACLE_DISTANCE with send_obstacle_distance = true"
+        sectors = obstacles[-1].distances_cm
+        assert len(sectors) == 72
+        # Every sector is an obstacle within the depth range, beyond max (max + 1), or unknown.
+        assert all(40 <= d <= 1001 or d == 65535 for d in sectors), sectors
+        code, stderr = loop.stop()
+        assert code == 0, stderr
+
+
+def test_the_dog_backend_flies_on_the_same_frames(
+    start_loop: Callable[..., Loop], subscribe: Callable[[Loop], Subscriber]
+) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    with FakeAutopilot(f"udpin:127.0.0.1:{port}", heartbeat_period_s=0.2) as autopilot:
+        loop = start_loop(mavlink_port=port, perception={"backend": "dog"})
+        telemetry = subscribe(loop)
+        setpoints = wait_setpoints(autopilot, after=0.0, count=20, timeout_s=START_TIMEOUT_S)
+        for setpoint in setpoints:
+            assert (setpoint.frame, setpoint.type_mask) == (BODY_OFFSET_NED, VELOCITY_ONLY)
+            assert 0.0 <= setpoint.vx_mps <= FORWARD_SPEED_MPS + 1e-6
+            assert abs(setpoint.vy_mps) <= MAX_LATERAL_MPS + 1e-6
+        depth = telemetry.latest("depth", 10.0, lambda d: d.sequence > 0)
+        # The DoG paints two depths: Z_F on the foreground, the bank's far plane elsewhere.
+        assert set(np.unique(depth.depth_mm)) <= {0, 1250, 2500}
         code, stderr = loop.stop()
         assert code == 0, stderr
 

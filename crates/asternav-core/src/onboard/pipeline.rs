@@ -34,6 +34,11 @@ use crate::bank::{BankSpec, PsfBank};
 use crate::depth::DepthMap;
 use crate::planner::{Intrinsics, Planner, PlannerError, PlannerInput, VelocityCommand};
 
+/// OBSTACLE_DISTANCE's valid range, cm: nearer than the camera can focus a dot reads as
+/// no data; farther than 10 m is past anything the bank's 0.5–2.5 m calibration resolves.
+const OBSTACLE_MIN_CM: u16 = 10;
+const OBSTACLE_MAX_CM: u16 = 1000;
+
 /// Why the runtime could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
@@ -515,7 +520,11 @@ impl InferenceStage {
                     DepthBackend::Asternet(_) => self.depth.depth_m.view(),
                     DepthBackend::Dog(dog) => dog.depth_m().view(),
                 };
-                match obstacle_sectors(depth, hfov_rad, &mut message.obstacle_cm) {
+                // The middle third of the rows: the band the drone flies through, without
+                // the floor and ceiling that would read as obstacles ahead.
+                let rows = depth.nrows();
+                let band = depth.slice(ndarray::s![rows / 3..rows - rows / 3, ..]);
+                match obstacle_sectors(band, hfov_rad, &mut message.obstacle_cm) {
                     Ok(geometry) => message.obstacle_geometry_deg = geometry,
                     Err(e) => tracing::debug!("OBSTACLE_DISTANCE sectors: {e}"),
                 }
@@ -635,14 +644,14 @@ impl ControlStage {
                 let latency_ms = plan.stamp.captured_at.elapsed().as_secs_f32() * 1e3;
                 book.frame_to_setpoint.record(latency_ms);
                 book.overhead
-                    .record((latency_ms - plan.inference_ms).max(0.0));
+                    .record((latency_ms - plan.frame_wait_ms - plan.inference_ms).max(0.0));
                 if self.send_obstacles
                     && let Err(e) = self.link.send_obstacle_distance(
                         &plan.obstacle_cm,
                         plan.obstacle_geometry_deg.0,
                         plan.obstacle_geometry_deg.1,
-                        10,
-                        1000,
+                        OBSTACLE_MIN_CM,
+                        OBSTACLE_MAX_CM,
                     )
                 {
                     tracing::debug!("OBSTACLE_DISTANCE: {e}");
