@@ -429,3 +429,16 @@ def test_subscribe_checks_its_arguments(tmp_path: Path) -> None:
     not_a_folder.write_text("")
     with pytest.raises(TelemetryError, match="cannot create --save-depth folder"):
         telemetry.subscribe(connect=["tcp/127.0.0.1:7447"], save_depth=not_a_folder)
+
+
+def test_camera_frames_encode_to_the_documented_anfr_layout() -> None:
+    image = np.array([[0.0, 0.5, 1.0], [0.25, np.nan, 0.125]], dtype=np.float32)
+    payload = telemetry.encode_frame(image, sequence=9, capture_time_unix_ns=CAPTURE_NS)
+    header = struct.pack("<4sHHHHHHQQ", b"ANFR", 1, 32, 3, 2, 0, 0, 9, CAPTURE_NS)
+    assert payload[:32] == header
+    pixels = struct.unpack("<6f", payload[32:])
+    assert pixels[:3] == (0.0, 0.5, 1.0)
+    assert pixels[3] == 0.25
+    assert math.isnan(pixels[4])
+    with pytest.raises(TelemetryError, match="2-D"):
+        telemetry.encode_frame(image[None], sequence=0, capture_time_unix_ns=0)
