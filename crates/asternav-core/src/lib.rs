@@ -15,6 +15,9 @@
 //!   and unpacked) into linear intensity.
 //! - [`planner`] owns the potential-field planner (paper §IV) that turns depth or a
 //!   foreground mask into a body-frame velocity command.
+//! - [`sim`] owns the closed-loop simulator's world: scenes (volume, obstacles,
+//!   materials) with ray and collision queries, their AvoidBench traversability, and the
+//!   paper's seeded preset layouts.
 //! - [`onboard`] (the `onboard` feature) owns the runtime that flies: camera → ONNX
 //!   inference → planner → MAVLink, with Zenoh telemetry.
 //!
@@ -30,6 +33,7 @@ pub mod image_io;
 pub mod onboard;
 pub mod optics;
 pub mod planner;
+pub mod sim;
 pub mod synth;
 
 pub use error::{Error, Result};
