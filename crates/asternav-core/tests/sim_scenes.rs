@@ -1,9 +1,11 @@
 //! Scenes, traversability and presets of the closed-loop simulator (issue 7, part 1),
 //! against hand-computed values.
 
+#![allow(clippy::expect_used)]
+
 use asternav_core::sim::{
-    self, Material, Obstacle, PRESET_NAMES, Pose, Scene, SceneError, Texture,
-    TraversabilityParams, Volume, preset, traversability,
+    self, Material, Obstacle, PRESET_NAMES, Pose, Scene, SceneError, Texture, TraversabilityParams,
+    Volume, preset, traversability,
 };
 use nalgebra::Vector3;
 
@@ -43,7 +45,10 @@ fn empty_room_matches_the_hand_sum() {
     // Corners and edge midpoints each see 6 m along the axes and 4√2 m along the
     // diagonals; the centre sees 6 + 6√2 m. Total 54 + 38√2 m.
     let t = t_of(&room_3x3());
-    assert!((t - t_from_sum(54.0 + 38.0 * SQRT2)).abs() < 1e-9, "T = {t}");
+    assert!(
+        (t - t_from_sum(54.0 + 38.0 * SQRT2)).abs() < 1e-9,
+        "T = {t}"
+    );
     assert!((t - 7.1257).abs() < 1e-4);
 }
 
@@ -153,7 +158,9 @@ fn rays_hit_each_primitive_where_expected() {
         },
     ];
     let o = Vector3::new(1.0, 5.0, 1.0);
-    let hit = scene.intersect(&o, &Vector3::new(2.0, 0.0, 0.0)).expect("box");
+    let hit = scene
+        .intersect(&o, &Vector3::new(2.0, 0.0, 0.0))
+        .expect("box");
     assert_eq!(hit.obstacle, 0);
     assert!((hit.distance_m - (4.0 - SQRT2 / 2.0)).abs() < 1e-9);
     // At a corner the slab method reports one of the two faces: normal at ±45° from −x.
@@ -239,8 +246,14 @@ fn bad_documents_name_the_field() {
         "ambient_luxx",
     );
     assert_invalid(&good.replace("\"goal_x_m\": 2.8,", ""), "goal_x_m");
-    assert_invalid(&good.replace("\"ambient_lux\": 0.001", "\"ambient_lux\": -1.0"), "ambient_lux");
-    assert_invalid(&good.replace("\"goal_x_m\": 2.8", "\"goal_x_m\": 0.1"), "goal_x_m");
+    assert_invalid(
+        &good.replace("\"ambient_lux\": 0.001", "\"ambient_lux\": -1.0"),
+        "ambient_lux",
+    );
+    assert_invalid(
+        &good.replace("\"goal_x_m\": 2.8", "\"goal_x_m\": 0.1"),
+        "goal_x_m",
+    );
 
     let mut scene = room_3x3();
     scene.obstacles.push(Obstacle::Box {
@@ -251,14 +264,41 @@ fn bad_documents_name_the_field() {
     });
     let good = scene.to_json();
     assert!(Scene::from_json(&good).is_ok());
-    assert_invalid(&good.replace("0.5,\n        0.5,\n        1.0", "0.5,\n        -0.5,\n        1.0"), "obstacles[0].size_m[1]");
-    assert_invalid(&good.replace("\"yaw_rad\": 0.0,\n      \"material\"", "\"yaw_rad\": 0.0,\n      \"colour\": 1,\n      \"material\""), "colour");
-    assert_invalid(&good.replace("\"albedo\": 0.04", "\"albedo\": 1.5"), "obstacles[0].material.albedo");
-    assert_invalid(&good.replace("\"kind\": \"box\"", "\"kind\": \"cone\""), "cone");
+    assert_invalid(
+        &good.replace(
+            "0.5,\n        0.5,\n        1.0",
+            "0.5,\n        -0.5,\n        1.0",
+        ),
+        "obstacles[0].size_m[1]",
+    );
+    assert_invalid(
+        &good.replace(
+            "\"yaw_rad\": 0.0,\n      \"material\"",
+            "\"yaw_rad\": 0.0,\n      \"colour\": 1,\n      \"material\"",
+        ),
+        "colour",
+    );
+    assert_invalid(
+        &good.replace("\"albedo\": 0.04", "\"albedo\": 1.5"),
+        "obstacles[0].material.albedo",
+    );
+    assert_invalid(
+        &good.replace("\"kind\": \"box\"", "\"kind\": \"cone\""),
+        "cone",
+    );
     // Outside the volume: centre moved to x = 2.9, so the box reaches x = 3.15 > 3.
-    assert_invalid(&good.replace("2.0,\n        1.5,\n        0.5", "2.9,\n        1.5,\n        0.5"), "obstacles[0]: extends outside the volume");
+    assert_invalid(
+        &good.replace(
+            "2.0,\n        1.5,\n        0.5",
+            "2.9,\n        1.5,\n        0.5",
+        ),
+        "obstacles[0]: extends outside the volume",
+    );
     // The start inside the box.
-    assert_invalid(&good.replace("0.2,\n      1.5,\n      1.0", "2.0,\n      1.5,\n      0.5"), "start.position_m");
+    assert_invalid(
+        &good.replace("0.2,\n      1.5,\n      1.0", "2.0,\n      1.5,\n      0.5"),
+        "start.position_m",
+    );
 }
 
 #[test]
@@ -275,9 +315,18 @@ fn files_round_trip_and_load_errors_name_the_file() {
     assert!(err.to_string().contains("missing.json"));
 
     let broken = dir.path().join("broken.json");
-    std::fs::write(&broken, scene.to_json().replace("\"diameter_m\": 0.00635", "\"diameter_m\": 0.0")).expect("write");
+    std::fs::write(
+        &broken,
+        scene
+            .to_json()
+            .replace("\"diameter_m\": 0.00635", "\"diameter_m\": 0.0"),
+    )
+    .expect("write");
     let message = Scene::load(&broken).expect_err("zero rope").to_string();
-    assert!(message.contains("broken.json") && message.contains("obstacles[0].diameter_m"), "{message}");
+    assert!(
+        message.contains("broken.json") && message.contains("obstacles[0].diameter_m"),
+        "{message}"
+    );
 }
 
 #[test]
@@ -293,7 +342,10 @@ fn presets_hit_the_papers_traversability() {
                 scene.obstacles.len(),
                 started.elapsed()
             );
-            assert!((t - target).abs() <= 0.03 * target, "{name} seed {seed}: T = {t}");
+            assert!(
+                (t - target).abs() <= 0.03 * target,
+                "{name} seed {seed}: T = {t}"
+            );
             scene.validate().expect("valid");
             assert!(!scene.collides(&Vector3::from(scene.start.position_m), sim::DRONE_RADIUS_M));
         }

@@ -171,8 +171,14 @@ mod tests {
         assert!((t - 3.0).abs() < 1e-12);
         assert_eq!(n, Vector3::z());
         // Passing over the top, and beside the side: misses.
-        assert!(c.ray(&Vector3::new(-3.0, 0.0, 2.1), &unit(1.0, 0.0, 0.0)).is_none());
-        assert!(c.ray(&Vector3::new(-3.0, 0.6, 1.0), &unit(1.0, 0.0, 0.0)).is_none());
+        assert!(
+            c.ray(&Vector3::new(-3.0, 0.0, 2.1), &unit(1.0, 0.0, 0.0))
+                .is_none()
+        );
+        assert!(
+            c.ray(&Vector3::new(-3.0, 0.6, 1.0), &unit(1.0, 0.0, 0.0))
+                .is_none()
+        );
         // A slanted ray from above that the side would catch only below s = 0 hits the
         // top cap: from (−1, 0, 3) towards (0, 0, 2) it crosses z = 2 at x = 0.
         let (t, n) = c

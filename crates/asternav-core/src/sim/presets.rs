@@ -51,6 +51,9 @@ const START_OFFSET_M: f64 = 0.5;
 /// Clear space from the start position to the first obstacle (the paper's setup).
 const START_CLEARANCE_M: f64 = 1.0;
 
+/// Black PVC poles in `dark-objects` (thin poles barely change T but crowd out boxes).
+const DARK_POLES: usize = 6;
+
 /// Resolution of the open-course check.
 const COURSE_CELL_M: f64 = 0.05;
 
@@ -79,7 +82,7 @@ enum Family {
     },
     /// Boxes of edges 1.15–1.28 m on the floor.
     Boxes { material: Material },
-    /// Black boxes and black PVC poles, drawn alternately.
+    /// Black boxes and [`DARK_POLES`] black PVC poles (every third draw until then).
     DarkObjects,
 }
 
@@ -90,7 +93,8 @@ struct Spec {
     volume: Volume,
     flight_height_m: f64,
     ambient_lux: f64,
-    /// Smallest horizontal gap between obstacles.
+    /// Smallest horizontal gap between obstacles (the open-course check, not this gap,
+    /// guarantees a way through).
     gap_m: f64,
     /// A horizontal bar or rope across the course (diameter, material), which the drone
     /// must climb over or duck under.
@@ -136,7 +140,7 @@ fn spec(name: &str) -> Result<Spec> {
             volume: HALL_VOLUME,
             flight_height_m: 1.0,
             ambient_lux: INDOOR_LUX,
-            gap_m: 0.3,
+            gap_m: 0.15,
             // The paper's horizontal obstacle: a pole across the course.
             crossbar: Some((POLE_DIAMETER_M, bark(0.40, 0.5, 0.10))),
             // Rock and moss textures printed on cardboard.
@@ -150,7 +154,7 @@ fn spec(name: &str) -> Result<Spec> {
             volume: HALL_VOLUME,
             flight_height_m: 1.0,
             ambient_lux: INDOOR_LUX,
-            gap_m: 0.3,
+            gap_m: 0.02,
             // Predominantly black with small red and yellow patches.
             crossbar: Some((
                 ROPE_DIAMETER_M,
@@ -217,8 +221,6 @@ pub fn preset(name: &str, seed: u64) -> Result<Scene> {
             closest = error;
         }
         measure(&mut scene, best.0)?;
-        let full = { let mut s2 = scene.clone(); measure(&mut s2, candidates.len())? };
-        eprintln!("DEBUG {} attempt {attempt}: n {} of {} T {:.3} full {:.3} open {}", spec.name, best.0, candidates.len(), best.1, full, course_is_open(&scene));
         if error <= TOLERANCE && course_is_open(&scene) {
             scene.validate()?;
             return Ok(scene);
@@ -265,7 +267,11 @@ fn base_scene(spec: &Spec, rng: &mut ChaCha8Rng) -> (Scene, usize) {
         name: spec.name.to_owned(),
         volume: v,
         start: Pose {
-            position_m: [start_x_m, 0.5 * (v.min_m[1] + v.max_m[1]), spec.flight_height_m],
+            position_m: [
+                start_x_m,
+                0.5 * (v.min_m[1] + v.max_m[1]),
+                spec.flight_height_m,
+            ],
             yaw_rad: 0.0,
         },
         goal_x_m: v.max_m[0] - 0.5,
@@ -344,7 +350,9 @@ fn draw_shape(spec: &Spec, draw: usize, rng: &mut ChaCha8Rng) -> Shape {
             material,
         },
         Family::Boxes { material } => random_box(rng, material),
-        Family::DarkObjects if draw % 2 == 0 => random_box(rng, Material::MATTE_BLACK),
+        Family::DarkObjects if draw % 3 != 2 || draw / 3 >= DARK_POLES => {
+            random_box(rng, Material::MATTE_BLACK)
+        }
         Family::DarkObjects => Shape::Pole {
             diameter_m: POLE_DIAMETER_M,
             height_m: 1.56,
@@ -392,7 +400,10 @@ fn footprint_points(obstacle: &Obstacle, height_m: f64) -> Vec<(Vector3<f64>, f6
         }
         Obstacle::Pole {
             base_m, diameter_m, ..
-        } => vec![(Vector3::new(base_m[0], base_m[1], height_m), diameter_m / 2.0)],
+        } => vec![(
+            Vector3::new(base_m[0], base_m[1], height_m),
+            diameter_m / 2.0,
+        )],
         // Ropes run along the course's width; candidates keep clear of them by x alone.
         Obstacle::Rope { .. } => Vec::new(),
     }
@@ -438,8 +449,7 @@ fn draw_candidates(spec: &Spec, scene: &Scene, rng: &mut ChaCha8Rng) -> Vec<Obst
             .all(|&x| (centre[0] - x).abs() >= reach_m + spec.gap_m)
             && kept.iter().all(|(other, other_reach_m, c)| {
                 // Bounding circles far apart need no exact test.
-                (centre[0] - c[0]).hypot(centre[1] - c[1])
-                    >= reach_m + other_reach_m + spec.gap_m
+                (centre[0] - c[0]).hypot(centre[1] - c[1]) >= reach_m + other_reach_m + spec.gap_m
                     || gap_m(&obstacle, other, spec.flight_height_m) >= spec.gap_m
             });
         if clear {

@@ -46,9 +46,7 @@ impl Volume {
 
     /// Whether a sphere of `radius_m` around `point` lies wholly inside.
     pub fn contains_sphere(&self, point: &Vector3<f64>, radius_m: f64) -> bool {
-        (0..3).all(|i| {
-            point[i] - radius_m >= self.min_m[i] && point[i] + radius_m <= self.max_m[i]
-        })
+        (0..3).all(|i| point[i] - radius_m >= self.min_m[i] && point[i] + radius_m <= self.max_m[i])
     }
 
     /// Distance along the unit `direction` from `origin` (inside) to the boundary.
@@ -422,12 +420,17 @@ impl Scene {
         }
         let start = Vector3::from(self.start.position_m);
         if !(start.iter().all(|c| c.is_finite()) && self.start.yaw_rad.is_finite()) {
-            return Err(SceneError::invalid("start", "position and yaw must be finite"));
+            return Err(SceneError::invalid(
+                "start",
+                "position and yaw must be finite",
+            ));
         }
         if !v.contains_sphere(&start, DRONE_RADIUS_M) {
             return Err(SceneError::invalid(
                 "start.position_m",
-                format!("the drone (radius {DRONE_RADIUS_M} m) does not fit inside the volume there"),
+                format!(
+                    "the drone (radius {DRONE_RADIUS_M} m) does not fit inside the volume there"
+                ),
             ));
         }
         if let Some(i) = self.colliding_obstacle(&start, DRONE_RADIUS_M) {
