@@ -5,7 +5,7 @@
 //!   light and obstacles (boxes, vertical poles and trunks, ropes) with their materials;
 //!   saving, loading and validating scene files; ray intersection and collision queries.
 //! - [`material`] owns surface reflectance at 850 nm, including procedural texture.
-//! - [`traversability`] owns the AvoidBench traversability measure of a scene.
+//! - [`mod@traversability`] owns the AvoidBench traversability measure of a scene.
 //! - [`presets`] owns the seeded generators of the paper's four scenes (Table I), each
 //!   tuned to its traversability.
 //!

@@ -5,20 +5,23 @@
 //! |---|---|---|---|
 //! | `forest1` | 18.30 | 0.1 lux | textured trunks, Ø 0.15–0.40 m, outdoors |
 //! | `forest2` | 8.20 | 0.1 lux | textured trunks, Ø 0.25–0.60 m, outdoors |
-//! | `boxes` | 4.80 | 1 mlux | textured boxes of 1.15–1.28 m in the 11 × 4.5 × 3.65 m netted hall |
+//! | `boxes` | 4.80 | 1 mlux | textured boxes of 1.15–1.28 m and one Ø 43 mm bar across the course, in the 11 × 4.5 × 3.65 m netted hall |
 //! | `dark-objects` | 3.50 | 1 mlux | matte black boxes and PVC poles (1.56 m, Ø 43 mm), one black rope (Ø 6.35 mm) across the course, same hall |
 //!
 //! The paper gives no forest dimensions; the forests here are 20 m × 8 m × 6 m courses
 //! with trunks up to the top of the volume.
 //!
 //! **How a layout is tuned.** A seeded ChaCha8 stream draws a sequence of candidate
-//! obstacles, each kept only if it clears every earlier one by a gap the drone fits
-//! through. The scene with the first n candidates is a prefix of the one with n + 1, so
+//! obstacles, each kept only if it clears every earlier one by the preset's gap (0.6 m
+//! and 0.5 m between trunks, 0.15 m between boxes; dark objects may nearly touch, forming
+//! walls). The scene with the first n candidates is a prefix of the one with n + 1, so
 //! its traversability can only fall as n grows, and bisection on n finds the count closest
 //! to the target. If that count misses the target by more than [`TOLERANCE`], or the
 //! course is closed (no path at flight height from the start to the goal line for the
 //! drone's sphere; ropes are passed by climbing), the next stream of the seed is tried.
-//! The scene is therefore a pure function of (preset, seed). The drone starts 0.5 m into
+//! The indoor targets lie close to how densely such boxes pack in the hall, so there a
+//! few streams are usually tried (still milliseconds). The scene is therefore a pure
+//! function of (preset, seed). The drone starts 0.5 m into
 //! the volume and 1 m before the first obstacle; the goal line is 0.5 m before the end.
 
 use std::collections::VecDeque;
@@ -181,7 +184,7 @@ fn spec(name: &str) -> Result<Spec> {
 /// the same scene, whose traversability is within [`TOLERANCE`] of the paper's.
 pub fn preset(name: &str, seed: u64) -> Result<Scene> {
     let spec = spec(name)?;
-    let mut closest = f64::NAN;
+    let mut closest = f64::INFINITY;
     for attempt in 0..MAX_ATTEMPTS {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(attempt);
@@ -217,9 +220,7 @@ pub fn preset(name: &str, seed: u64) -> Result<Scene> {
             }
         }
         let error = (best.1 - spec.target).abs() / spec.target;
-        if closest.is_nan() || error < closest {
-            closest = error;
-        }
+        closest = closest.min(error);
         measure(&mut scene, best.0)?;
         if error <= TOLERANCE && course_is_open(&scene) {
             scene.validate()?;

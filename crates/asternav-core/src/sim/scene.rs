@@ -107,7 +107,8 @@ pub enum Obstacle {
         /// Surface reflectance.
         material: Material,
     },
-    /// A thin cylinder between two points, usually strung horizontally across the course.
+    /// A thin cylinder between two points, usually strung horizontally across the course:
+    /// a rope, or a bar such as a pole laid across it.
     Rope {
         /// One end, world frame.
         start_m: [f64; 3],
