@@ -163,6 +163,14 @@ class Subscriber:
     messages: queue.Queue[tuple[str, bytes, float]] = field(default_factory=queue.Queue)
     handles: list[Any] = field(default_factory=list)
 
+    def drain(self) -> None:
+        """Forgets every message received so far."""
+        while True:
+            try:
+                self.messages.get_nowait()
+            except queue.Empty:
+                return
+
     def latest(self, topic: str, timeout_s: float, predicate: Callable[[Any], bool]) -> Any:
         """Waits for a decoded message on ``topic`` that satisfies ``predicate``."""
         deadline = time.monotonic() + timeout_s
@@ -388,6 +396,7 @@ def test_fail_safes_hold_on_a_stalled_camera_and_on_nan_frames(
         telemetry.latest("state", START_TIMEOUT_S, lambda s: s["autopilot_link"] == "alive")
         publish_frames(telemetry.session, "sim/camera", default_frames, 3.0)
         stalled_at = time.monotonic()
+        telemetry.drain()
         moving_before = [s for s in autopilot.setpoints(since=stalled_at - 2.0) if moving(s)]
         assert moving_before, "the loop never flew on the published frames"
         # The stall: every setpoint after the perception limit (plus one tick and the
@@ -402,13 +411,14 @@ def test_fail_safes_hold_on_a_stalled_camera_and_on_nan_frames(
 
         nan_frames = default_frames.copy()
         nan_frames[:, 100:110, 200:210] = np.nan
+        telemetry.drain()
         started = time.monotonic()
         publish_frames(telemetry.session, "sim/camera", nan_frames, 1.5)
         during = autopilot.setpoints(since=started + 0.1)
         assert during
         assert all(is_hold(s) for s in during)
-        state = telemetry.latest("state", 3.0, lambda s: s["failsafe"] is not None)
-        assert state["failsafe"] in ("invalid_frame", "perception_stalled")
+        # Published while the NaN frames flowed (queued in order, read after).
+        telemetry.latest("state", 3.0, lambda s: s["failsafe"] == "invalid_frame")
 
         publish_frames(telemetry.session, "sim/camera", default_frames, 1.5)
         assert [s for s in autopilot.setpoints(since=time.monotonic() - 1.0) if moving(s)]
