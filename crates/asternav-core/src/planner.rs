@@ -411,6 +411,10 @@ pub struct Plan {
     pub nearest_foreground_m: Option<f32>,
 }
 
+/// Widest grid the free-space search runs on, columns: wider frames are searched on every
+/// n-th pixel (see `Planner::largest_free_centroid`).
+pub const FREE_SPACE_MAX_COLUMNS: usize = 96;
+
 /// A dodge weaker than this share of its limits (the larger of |right| / `max_lateral_mps`
 /// and |down| / `max_vertical_mps`) is too weak to clear a blocked centre. At the default
 /// limits that is 0.1 m/s sideways: over 1 m of approach at the blocked 0.125 m/s, 0.8 m
@@ -690,11 +694,21 @@ impl Planner {
     /// `is_free(row, column)`, or `None` when no pixel is free. Of regions of equal size the
     /// one whose centroid lies farthest right wins (then the first in raster order), so a
     /// mirror-symmetric scene is dodged to the right, the same way every frame.
+    ///
+    /// Frames wider than [`FREE_SPACE_MAX_COLUMNS`] are searched on a grid of every
+    /// `step`-th pixel (the centre pixel of each `step × step` cell), which keeps the search
+    /// well under a millisecond at 384×288 and leaves smaller frames exact.
     fn largest_free_centroid(
         &mut self,
         is_free: impl Fn(usize, usize) -> bool,
     ) -> Option<(f64, f64)> {
-        let (height, width) = (self.intrinsics.height_px, self.intrinsics.width_px);
+        let (full_height, full_width) = (self.intrinsics.height_px, self.intrinsics.width_px);
+        let step = full_width.div_ceil(FREE_SPACE_MAX_COLUMNS).max(1);
+        let (height, width) = (full_height.div_ceil(step), full_width.div_ceil(step));
+        let to_pixel = |cell: usize, full: usize| (cell * step + step / 2).min(full - 1);
+        let is_free = |row: usize, column: usize| {
+            is_free(to_pixel(row, full_height), to_pixel(column, full_width))
+        };
         self.labels.clear();
         self.labels.resize(height * width, 0);
         self.stack.clear();
@@ -712,8 +726,8 @@ impl Planner {
             while let Some(pixel) = self.stack.pop() {
                 let (row, column) = (pixel / width, pixel % width);
                 count += 1;
-                row_sum += row as f64;
-                column_sum += column as f64;
+                row_sum += to_pixel(row, full_height) as f64;
+                column_sum += to_pixel(column, full_width) as f64;
                 let neighbours = [
                     (row > 0).then(|| pixel - width),
                     (row + 1 < height).then(|| pixel + width),

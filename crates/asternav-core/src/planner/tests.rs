@@ -672,3 +672,27 @@ fn foreground_nearer_than_the_brake_distance_stops_forward_motion_but_not_the_do
     assert_eq!(plan.target.forward_mps, 0.5, "{plan:?}");
     assert!(plan.target.right_mps > 0.0, "{plan:?}");
 }
+
+#[test]
+fn full_resolution_free_space_is_searched_on_a_grid_with_the_same_answer() {
+    // The right-free scene above at 6x the size (384 x 288, f = 600 px): the search runs on
+    // every 4th pixel, whose centroid (column 312 against the exact 311.5) moves the steer by
+    // under half a percent.
+    let intrinsics = intrinsics().scaled_to(384, 288);
+    let mut mask = Array2::from_elem((288, 384), false);
+    mask.slice_mut(s![.., ..240]).fill(true);
+    let config = PlannerConfig {
+        free_space_gain: 5.0,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics).unwrap();
+    let plan = planner
+        .plan(PlannerInput::Foreground(mask.view()), 0.05)
+        .unwrap();
+    let exact = 5.0 * 0.5 * (311.5 - intrinsics.cx_px) / intrinsics.fx_px;
+    assert!(
+        close(plan.target.right_mps, exact, 0.005 * exact),
+        "{plan:?}"
+    );
+    assert!(plan.target.down_mps.abs() < 0.005, "{plan:?}");
+}
