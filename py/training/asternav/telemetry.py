@@ -11,8 +11,10 @@ from __future__ import annotations
 import json
 import math
 import queue
+import signal
 import struct
 import sys
+import threading
 import time
 import zlib
 from collections.abc import Mapping, Sequence
@@ -389,6 +391,12 @@ def subscribe(
         except queue.Full:
             summary.dropped += 1
 
+    # Ctrl-C sets a flag that the loop checks between samples, so that the interrupt never
+    # lands inside a Zenoh call (where it could leave the session half closed).
+    interrupted = threading.Event()
+    previous_handler = None
+    if threading.current_thread() is threading.main_thread():
+        previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
     start = time.monotonic()
     deadline = None if duration_s is None else start + duration_s
     session = None
@@ -404,7 +412,7 @@ def subscribe(
                     lambda sample, topic=topic: enqueue(topic, sample.payload.to_bytes()),
                 )
             )
-        while count is None or summary.received["depth"] < count:
+        while (count is None or summary.received["depth"] < count) and not interrupted.is_set():
             wait_s = 0.2 if deadline is None else deadline - time.monotonic()
             if wait_s <= 0:
                 break
@@ -436,13 +444,16 @@ def subscribe(
             if topic == "state":
                 last_state = record
     except KeyboardInterrupt:
-        summary.interrupted = True
+        interrupted.set()
     finally:
+        if previous_handler is not None:
+            signal.signal(signal.SIGINT, previous_handler)
         # Undeclaring first stops the callbacks before the session goes away.
         for subscriber in subscribers:
             subscriber.undeclare()
         if session is not None:
             session.close()
+    summary.interrupted = interrupted.is_set()
     summary.elapsed_s = time.monotonic() - start
     return summary
 
