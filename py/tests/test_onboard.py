@@ -549,3 +549,52 @@ def test_check_accepts_the_default_config() -> None:
         timeout=120,
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_systemd_notify_readiness_watchdog_and_stopping(tmp_path: Path) -> None:
+    """The sd_notify protocol as systemd runs it: a datagram socket in NOTIFY_SOCKET."""
+    path = tmp_path / "notify.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as listener:
+        listener.bind(str(path))
+        listener.settimeout(0.5)
+        env = runtime_env()
+        env["NOTIFY_SOCKET"] = str(path)
+        env["WATCHDOG_USEC"] = "400000"
+        config = write_config(
+            tmp_path / "notify.toml",
+            {
+                "perception": {"model": MODEL, "threads": 1},
+                "telemetry": {"enabled": False},
+                "mavlink": {"url": f"udpout:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"},
+            },
+        )
+        process = subprocess.Popen(
+            [str(onboard_binary()), "-c", str(config)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        messages: list[str] = []
+        try:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while messages.count("WATCHDOG=1") < 3 and time.monotonic() < deadline:
+                try:
+                    messages.append(listener.recv(256).decode())
+                except TimeoutError:
+                    continue
+            process.send_signal(signal.SIGINT)
+            _, stderr = process.communicate(timeout=15)
+            while True:
+                try:
+                    messages.append(listener.recv(256).decode())
+                except TimeoutError:
+                    break
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.communicate()
+    assert process.returncode == 0, stderr
+    assert messages[0] == "READY=1", messages
+    assert messages.count("WATCHDOG=1") >= 3, messages
+    assert messages[-1] == "STOPPING=1", messages
