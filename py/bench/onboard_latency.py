@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from asternav import data, optics
+from asternav import configfile, data, optics
 from asternav.autopilot import FakeAutopilot
 
 REPO = Path(__file__).resolve().parents[2]
@@ -49,23 +49,6 @@ def free_port(kind: int) -> int:
     with socket.socket(socket.AF_INET, kind) as probe:
         probe.bind(("127.0.0.1", 0))
         return int(probe.getsockname()[1])
-
-
-def toml_text(config: dict[str, dict[str, Any]]) -> str:
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = []
-    for section, keys in config.items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {value(v)}" for k, v in keys.items()]
-    return "\n".join(lines) + "\n"
 
 
 def baseline_inference_ms(model: Path, threads: int, runs: int) -> dict[str, float]:
@@ -98,7 +81,7 @@ def run_loop(
     port = free_port(socket.SOCK_DGRAM)
     config["mavlink"]["url"] = f"udpout:127.0.0.1:{port}"
     config_path = work / "onboard.toml"
-    config_path.write_text(toml_text(config))
+    config_path.write_text(configfile.to_toml(config))
     stats_path = work / "stats.json"
     env = dict(os.environ, VIRTUAL_ENV=sys.prefix, ASTERNAV_LOG="warn")
     with FakeAutopilot(f"udpin:127.0.0.1:{port}") as autopilot:

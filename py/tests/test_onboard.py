@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from asternav import data, optics
+from asternav import configfile, data, optics
 from asternav.autopilot import FakeAutopilot, Setpoint
 from asternav.telemetry import decode_depth, decode_json, encode_frame
 
@@ -62,22 +62,12 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
         return int(probe.getsockname()[1])
 
 
-def toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str | Path):
-        return json.dumps(str(value))
-    if isinstance(value, list):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    return repr(value)
-
-
 def write_config(path: Path, sections: dict[str, dict[str, Any]]) -> Path:
-    lines = []
-    for section, keys in sections.items():
-        lines.append(f"[{section}]")
-        lines += [f"{key} = {toml_value(value)}" for key, value in keys.items()]
-    path.write_text("\n".join(lines) + "\n")
+    plain = {
+        name: {key: str(v) if isinstance(v, Path) else v for key, v in keys.items()}
+        for name, keys in sections.items()
+    }
+    path.write_text(configfile.to_toml(plain))
     return path
 
 

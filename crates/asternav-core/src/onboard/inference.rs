@@ -425,7 +425,7 @@ impl OnnxDepth {
                 .with_intra_threads(config.threads)
                 .map_err(|e| model_error(e.to_string()))?;
         }
-        let mut session = builder
+        let session = builder
             .with_execution_providers([provider])
             .map_err(|e| match config.provider {
                 Provider::Cpu => model_error(e.to_string()),
@@ -467,7 +467,6 @@ impl OnnxDepth {
         binding
             .bind_output("log_variance", log_variance)
             .map_err(run_error)?;
-        let _ = &mut session;
         Ok(Self {
             session,
             binding,

@@ -14,8 +14,8 @@
 //! all (armed, GUIDED, heartbeat alive).
 
 use std::path::Path;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
 use std::thread::{JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
@@ -190,7 +190,6 @@ pub struct Runtime {
     last_tick_ns: Arc<AtomicU64>,
     started: Instant,
     link: Arc<MavlinkLink>,
-    latest_stats: Arc<Mutex<StatsReport>>,
     backend: &'static str,
 }
 
@@ -258,7 +257,6 @@ impl Runtime {
         let health = Arc::new(CameraHealth::default());
         let started = Instant::now();
         let last_tick_ns = Arc::new(AtomicU64::new(0));
-        let latest_stats = Arc::new(Mutex::new(StatsReport::default()));
         let inferred = Arc::new(AtomicU64::new(0));
         let initial_state = StateSnapshot {
             autopilot: link.status(),
@@ -298,7 +296,6 @@ impl Runtime {
                 stats,
                 running: running.clone(),
                 last_tick_ns: last_tick_ns.clone(),
-                latest_stats: latest_stats.clone(),
                 inferred: inferred.clone(),
                 started,
                 rate_hz: config.control.rate_hz,
@@ -352,7 +349,6 @@ impl Runtime {
             last_tick_ns,
             started,
             link,
-            latest_stats,
             backend: backend_name,
         })
     }
@@ -361,11 +357,6 @@ impl Runtime {
     pub fn is_alive(&self) -> bool {
         let last = Duration::from_nanos(self.last_tick_ns.load(Ordering::Acquire));
         self.started.elapsed().saturating_sub(last) < Duration::from_secs(1)
-    }
-
-    /// The latest stats report.
-    pub fn stats(&self) -> StatsReport {
-        self.latest_stats.lock().map(|s| *s).unwrap_or_default()
     }
 
     /// `asternet` or `dog`.
@@ -561,7 +552,6 @@ struct ControlStage {
     stats: triple_buffer::Input<StatsReport>,
     running: Arc<AtomicBool>,
     last_tick_ns: Arc<AtomicU64>,
-    latest_stats: Arc<Mutex<StatsReport>>,
     inferred: Arc<AtomicU64>,
     started: Instant,
     rate_hz: f64,
@@ -744,9 +734,6 @@ impl ControlStage {
         book.period_counts = (captured, inferred, book.ticks);
         *self.stats.input_buffer_mut() = report;
         self.stats.publish();
-        if let Ok(mut latest) = self.latest_stats.try_lock() {
-            *latest = report;
-        }
         report
     }
 
@@ -758,11 +745,7 @@ impl ControlStage {
             std::thread::sleep(Duration::from_millis(20));
         }
         tracing::info!("sent zero velocity; stopping");
-        let last = self.publish_stats(book);
-        if let Ok(mut latest) = self.latest_stats.lock() {
-            *latest = last;
-        }
-        last
+        self.publish_stats(book)
     }
 }
 

@@ -249,19 +249,25 @@ pub fn run_publisher(
                 serde_json::to_vec(feeds.command.output_buffer()).unwrap_or_default(),
             );
         }
-        feeds.state.update();
-        let current = feeds.state.output_buffer();
-        // Published on any change of what the message says, else every `state_period`.
-        let content = state_message(&StateSnapshot {
-            uptime_s: 0.0,
-            ..*current
-        });
-        let due = last_state
+        let fresh_state = feeds.state.update();
+        let period_over = last_state
             .as_ref()
-            .is_none_or(|(at, last)| at.elapsed() >= state_period || last != &content);
-        if due {
-            put(2, &state, state_message(current));
-            last_state = Some((Instant::now(), content));
+            .is_none_or(|(at, _)| at.elapsed() >= state_period);
+        if fresh_state || period_over {
+            let current = feeds.state.output_buffer();
+            // Published on any change of what the message says, else every `state_period`.
+            let content = state_message(&StateSnapshot {
+                uptime_s: 0.0,
+                ..*current
+            });
+            if period_over
+                || last_state
+                    .as_ref()
+                    .is_some_and(|(_, last)| last != &content)
+            {
+                put(2, &state, state_message(current));
+                last_state = Some((Instant::now(), content));
+            }
         }
         if feeds.stats.update() {
             put(

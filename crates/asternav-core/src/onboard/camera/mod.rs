@@ -268,7 +268,7 @@ pub fn run_capture(
 }
 
 /// Sleeps `total`, waking early when `running` turns false.
-pub(crate) fn sleep_while_running(total: Duration, running: &AtomicBool) {
+fn sleep_while_running(total: Duration, running: &AtomicBool) {
     let end = Instant::now() + total;
     while running.load(Ordering::Acquire) {
         let left = end.saturating_duration_since(Instant::now());
