@@ -16,10 +16,12 @@ TARGET_DIR := $(or $(CARGO_TARGET_DIR),target)
 ONBOARD_FEATURES ?= onboard,v4l2
 ONBOARD := $(TARGET_DIR)/debug/asternav-onboard
 ONBOARD_RELEASE := $(TARGET_DIR)/release/asternav-onboard
+SIM := $(TARGET_DIR)/debug/asternav-sim
+FLIGHT_RUNS ?= 5
 ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
 
-.PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly dataset bench \
-	bench-onboard model fig8 test test-rust test-python lint
+.PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly flight \
+	flight-table dataset bench bench-onboard model fig8 test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -32,7 +34,7 @@ install: system-deps ## create the virtual environment and build and install ast
 system-deps: ## Debian packages the build needs (libclang-dev, for the V4L2 bindings)
 	@sh deploy/system-deps.sh
 
-run: install banks preview evaluate fly ## install, then run the main job on its defaults
+run: install banks preview evaluate fly flight ## install, then run the main job on its defaults
 
 banks: ## simulate the default coded, open and pinhole banks and draw their contact sheets
 	@for aperture in $(APERTURES); do \
@@ -47,14 +49,24 @@ evaluate: ## evaluate the shipped AsterNet-lite on held-out frames of the coded 
 	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 64 --quiet \
 		--json $(OUT)/eval/asternet-lite.json --report $(OUT)/eval
 
-onboard: install ## build the onboard runtime, asternav-onboard (debug profile, as the tests use it)
-	cargo build -p asternav-core --features $(ONBOARD_FEATURES) --bin asternav-onboard --locked
+onboard: install ## build the onboard runtime, asternav-onboard, and the simulator, asternav-sim (debug profile, as the tests use them)
+	cargo build -p asternav-core --features $(ONBOARD_FEATURES) --bin asternav-onboard --bin asternav-sim --locked
 
 onboard-release: install ## build asternav-onboard optimised (benchmarks; deploy/README.md for the Jetson)
 	cargo build --release -p asternav-core --features $(ONBOARD_FEATURES) --bin asternav-onboard --locked
 
 fly: onboard ## the onboard loop on config/onboard.toml for 15 s against a simulated autopilot; out/onboard
 	$(BIN)/python py/bench/onboard_latency.py --binary $(ONBOARD) --seconds 15 --out $(OUT)/onboard
+
+flight: onboard ## closed-loop flights of the four preset scenes with the shipped model (FLIGHT_RUNS each); out/flight
+	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs $(FLIGHT_RUNS) --seed 0 \
+		--json $(OUT)/flight/summary.json --report $(OUT)/flight
+
+flight-table: onboard ## Table I as the issue measures it: 30 flights per scene, AsterNet and DoG; out/flight-table
+	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs 30 --seed 0 --backend asternet \
+		--json $(OUT)/flight-table/asternet.json --report $(OUT)/flight-table/asternet
+	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs 30 --seed 0 --backend dog \
+		--json $(OUT)/flight-table/dog.json --report $(OUT)/flight-table/dog
 
 dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out/data/synth-1k
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
@@ -106,5 +118,5 @@ test-rust: ## Rust unit and integration tests of the core, onboard runtime inclu
 	ORT_DYLIB_PATH=$(ORT_LIB) cargo test -p asternav-core --features $(ONBOARD_FEATURES) --locked
 
 test-python: onboard ## pytest through the bindings, and the onboard binary against real peers
-	ASTERNAV_ONBOARD=$(ONBOARD) $(BIN)/python -m pytest
+	ASTERNAV_ONBOARD=$(ONBOARD) ASTERNAV_SIM=$(SIM) $(BIN)/python -m pytest
 

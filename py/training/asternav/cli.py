@@ -194,6 +194,8 @@ def _eval(args: argparse.Namespace) -> int:
     overrides = {} if args.synth_config is None else _synth_config_overrides(args.synth_config)
     if (args.model is None) == (args.classic is None):
         raise optics.ConfigError("give exactly one of --model M.onnx and --classic METHOD")
+    if args.bank is None:
+        raise optics.ConfigError("asternav eval needs --bank DIR (the PSF bank to evaluate on)")
     bank = optics.load_bank(args.bank)
     common: dict[str, Any] = {
         "count": args.count,
@@ -222,6 +224,36 @@ def _eval(args: argparse.Namespace) -> int:
         + (f"; benchtop mean % l1 {bench['mean_l1_pct']:.2f}" if bench else "")
         + (f"; wrote {args.json}" if args.json is not None else "")
         + (f" and {args.report}/" if args.report is not None else "")
+    )
+    return 0
+
+
+def _eval_flight(args: argparse.Namespace) -> int:
+    from asternav import flight
+
+    options = flight.FlightOptions(
+        scenes=args.scene,
+        runs=args.runs,
+        seed=args.seed,
+        sitl=args.sitl,
+        backend=args.backend,
+        model=args.model,
+        config=args.config,
+        max_time_s=args.max_time,
+        binary=args.binary,
+        progress=not args.quiet,
+    )
+    result = flight.run(options, args.json, args.report)
+    for name, scene in result["scenes"].items():
+        failures = ", ".join(f"{count} {reason}" for reason, count in scene["failures"].items())
+        print(
+            f"{name}: {scene['successes']}/{scene['runs']} "
+            f"(traversability {scene['traversability']:.2f})"
+            + (f"; {failures}" if failures else "")
+        )
+    print(
+        f"all: {result['successes']}/{result['runs']} ({result['success_rate']:.1%}), "
+        f"{result['mode']}, {result['backend']}, real-time factor {result['real_time_factor']:.2f}"
     )
     return 0
 
@@ -430,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="evaluate a classical method instead of a model (the paper's Fig. 8 comparison)",
     )
-    evaluator.add_argument("--bank", type=Path, required=True, help="PSF bank folder")
+    evaluator.add_argument("--bank", type=Path, default=None, help="PSF bank folder (required)")
     evaluator.add_argument(
         "--seed",
         type=_non_negative_int,
@@ -463,6 +495,41 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluator.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluator.set_defaults(run=_eval)
+    evaluations = evaluator.add_subparsers(dest="evaluation", metavar="{flight}")
+    flights = evaluations.add_parser(
+        "flight",
+        help="closed-loop flights in the simulator: Table I (needs `make sim`)",
+        description="Flies the preset scenes (or scene files) with the runtime's perception and "
+        "planner in-process, or with the unmodified asternav-onboard in the loop (--sitl), and "
+        "reports the success rate per scene, the failure reasons and top-down trajectories.",
+    )
+    flights.add_argument(
+        "--scene",
+        action="append",
+        required=True,
+        help="forest1, forest2, boxes, dark-objects, all, or a scene file; repeatable",
+    )
+    flights.add_argument("--runs", type=_positive_int, default=30, help="flights per scene (30)")
+    flights.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=0,
+        help="a preset's layout and flight i's noise, drift, gusts and start (seed + i)",
+    )
+    flights.add_argument("--sitl", action="store_true", help="software in the loop")
+    flights.add_argument("--backend", choices=["asternet", "dog"], default=None)
+    flights.add_argument("--model", type=Path, default=None, help="AsterNet ONNX model")
+    flights.add_argument(
+        "--config", type=Path, default=None, help="asternav-onboard config to fly (TOML)"
+    )
+    flights.add_argument(
+        "--max-time", type=_positive_float, default=None, help="longest flight, s (90)"
+    )
+    flights.add_argument("--binary", type=Path, default=None, help="the asternav-sim binary")
+    flights.add_argument("--json", type=Path, default=None, help="summary JSON to write")
+    flights.add_argument("--report", type=Path, default=None, help="report folder to write")
+    flights.add_argument("--quiet", action="store_true", help="no progress bar")
+    flights.set_defaults(run=_eval_flight)
 
     compare = commands.add_parser(
         "compare", help="table and bar chart of several `asternav eval --json` results"

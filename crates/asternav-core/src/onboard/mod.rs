@@ -2,7 +2,8 @@
 //!
 //! - [`config`] owns the TOML configuration and the command-line overrides.
 //! - [`camera`] owns the frame sources and the capture stage.
-//! - [`inference`] owns ONNX Runtime (AsterNet) and the DoG backend.
+//! - [`inference`] owns ONNX Runtime (AsterNet) and the DoG backend; [`perception`] runs
+//!   one frame through a backend and the planner with its fail-safe verdict.
 //! - [`pipeline`] owns the threads, the lock-free handoffs between them, the fixed-rate
 //!   control tick and the perception fail-safe.
 //! - [`mavlink_link`] owns the flight-controller link: heartbeats, autopilot state,
@@ -17,6 +18,7 @@ pub mod camera;
 pub mod config;
 pub mod inference;
 pub mod mavlink_link;
+pub mod perception;
 pub mod pipeline;
 pub mod stats;
 pub mod telemetry;

@@ -26,13 +26,14 @@ use super::camera::{
     CameraError, CameraHealth, CameraState, Frame, FrameSource, Stamp, run_capture,
 };
 use super::config::{CameraSource, OnboardConfig};
-use super::inference::{DepthBackend, InferenceError};
+use super::inference::InferenceError;
 use super::mavlink_link::{MavlinkError, MavlinkLink, obstacle_sectors};
+use super::perception::{FIRST_FRAME_STEP_S, Perception, intrinsics_of, planner_step_s};
 use super::stats::{LatencyWindow, Rates, StageLatencies, StatsReport};
 use super::telemetry::{self, CommandReport, DepthSnapshot, StateSnapshot, TelemetryInputs};
 use crate::bank::{BankSpec, PsfBank};
 use crate::depth::DepthMap;
-use crate::planner::{Intrinsics, Planner, PlannerError, PlannerInput, VelocityCommand};
+use crate::planner::{PlannerError, VelocityCommand};
 
 /// OBSTACLE_DISTANCE's valid range, cm: nearer than the camera can focus a dot reads as
 /// no data; farther than 10 m is past anything the bank's 0.5–2.5 m calibration resolves.
@@ -198,19 +199,11 @@ impl Runtime {
     pub fn start(config: &OnboardConfig) -> Result<Self, StartError> {
         let bank = Arc::new(load_bank(config.optics.bank.as_deref())?);
         let (_, height, width) = bank.images.dim();
-        let camera_model = bank
-            .manifest
-            .spec
-            .as_ref()
-            .map(|spec| spec.camera)
-            .unwrap_or_default();
-        let intrinsics = Intrinsics::from_camera(&camera_model);
+        let intrinsics = intrinsics_of(&bank);
         let horizontal_fov_rad =
             2.0 * (intrinsics.width_px as f64 / (2.0 * intrinsics.fx_px)).atan();
-        let planner = Planner::new(config.planner.clone(), intrinsics)?;
-        let backend =
-            DepthBackend::open(&config.perception, &bank, config.planner.foreground_depth_m)?;
-        let backend_name = backend.name();
+        let perception = Perception::open(config, &bank)?;
+        let backend_name = perception.backend().name();
         tracing::info!(backend = backend_name, width, height, "perception ready");
 
         let wants_zenoh =
@@ -307,16 +300,13 @@ impl Runtime {
         };
         let inference = {
             let stage = InferenceStage {
-                backend,
-                planner,
+                perception,
                 frames: frames_out,
                 plans: plans_in,
                 depth_feed,
-                depth: DepthMap::zeros(height, width),
                 control: control.thread().clone(),
                 running: running.clone(),
                 inferred: inferred.clone(),
-                min_valid_fraction: config.control.min_valid_fraction,
                 depth_period: Duration::from_secs_f64(1.0 / config.telemetry.depth_rate_hz),
                 obstacles: config
                     .mavlink
@@ -409,16 +399,13 @@ fn v4l2_source(device: &Path, _config: &OnboardConfig) -> Result<Box<dyn FrameSo
 }
 
 struct InferenceStage {
-    backend: DepthBackend,
-    planner: Planner,
+    perception: Perception,
     frames: triple_buffer::Output<Frame>,
     plans: triple_buffer::Input<PlanMessage>,
     depth_feed: triple_buffer::Input<DepthSnapshot>,
-    depth: DepthMap,
     control: Thread,
     running: Arc<AtomicBool>,
     inferred: Arc<AtomicU64>,
-    min_valid_fraction: f32,
     depth_period: Duration,
     obstacles: Option<f32>,
 }
@@ -427,7 +414,6 @@ impl InferenceStage {
     fn run(mut self) {
         let mut last_capture: Option<Instant> = None;
         let mut last_depth_feed: Option<Instant> = None;
-        let mut errors_logged = 0_u32;
         while self.running.load(Ordering::Acquire) {
             if !self.frames.update() {
                 std::thread::park_timeout(Duration::from_millis(50));
@@ -436,65 +422,19 @@ impl InferenceStage {
             let frame = self.frames.output_buffer();
             let stamp = frame.stamp;
             let started = Instant::now();
-            let mut failure = frame
-                .image
-                .iter()
-                .any(|v| !v.is_finite())
-                .then_some(Failsafe::InvalidFrame);
-            if failure.is_none() {
-                let result = match &mut self.backend {
-                    DepthBackend::Asternet(model) => {
-                        model.estimate(&frame.image.view(), &mut self.depth)
-                    }
-                    DepthBackend::Dog(dog) => dog.segment(&frame.image.view()),
-                };
-                match result {
-                    Ok(()) => {
-                        if let DepthBackend::Asternet(_) = self.backend {
-                            failure = depth_failure(&self.depth, self.min_valid_fraction);
-                        }
-                    }
-                    Err(e) => {
-                        // One failing frame is worth a line; a failing stream is not worth thousands.
-                        if errors_logged < 10 || errors_logged.is_power_of_two() {
-                            tracing::error!("{e}");
-                        }
-                        errors_logged = errors_logged.saturating_add(1);
-                        failure = Some(Failsafe::InferenceFailed);
-                    }
-                }
-            }
+            let estimate = self.perception.estimate(&frame.image.view());
             let inferred_at = Instant::now();
             self.inferred.fetch_add(1, Ordering::Relaxed);
-            let dt_s = last_capture
-                .map_or(0.05, |last| {
+            let dt_s = last_capture.map_or(FIRST_FRAME_STEP_S, |last| {
+                planner_step_s(
                     stamp
                         .captured_at
                         .saturating_duration_since(last)
-                        .as_secs_f32()
-                })
-                .clamp(0.001, 0.5);
+                        .as_secs_f32(),
+                )
+            });
             last_capture = Some(stamp.captured_at);
-            let command = match failure {
-                Some(_) => {
-                    self.planner.reset();
-                    VelocityCommand::HOLD
-                }
-                None => {
-                    let input = match &self.backend {
-                        DepthBackend::Asternet(_) => PlannerInput::Depth(&self.depth),
-                        DepthBackend::Dog(dog) => PlannerInput::Foreground(dog.foreground().view()),
-                    };
-                    match self.planner.plan(input, dt_s) {
-                        Ok(plan) => plan.command,
-                        Err(e) => {
-                            tracing::error!("planner: {e}");
-                            failure = Some(Failsafe::InferenceFailed);
-                            VelocityCommand::HOLD
-                        }
-                    }
-                }
-            };
+            let (command, failure) = self.perception.plan(estimate, dt_s);
             let planned_at = Instant::now();
             let message = self.plans.input_buffer_mut();
             message.stamp = stamp;
@@ -507,10 +447,7 @@ impl InferenceStage {
             message.inference_ms = (inferred_at - started).as_secs_f32() * 1e3;
             message.planner_ms = (planned_at - inferred_at).as_secs_f32() * 1e3;
             if let Some(hfov_rad) = self.obstacles {
-                let depth = match &self.backend {
-                    DepthBackend::Asternet(_) => self.depth.depth_m.view(),
-                    DepthBackend::Dog(dog) => dog.depth_m().view(),
-                };
+                let depth = self.perception.depth_m();
                 // The middle third of the rows: the band the drone flies through, without
                 // the floor and ceiling that would read as obstacles ahead.
                 let rows = depth.nrows();
@@ -527,16 +464,8 @@ impl InferenceStage {
                 let snapshot = self.depth_feed.input_buffer_mut();
                 snapshot.stamp = stamp;
                 snapshot.failsafe = failure.is_some();
-                match &self.backend {
-                    DepthBackend::Asternet(_) => {
-                        snapshot.depth.depth_m.assign(&self.depth.depth_m);
-                        snapshot.depth.sigma_m.assign(&self.depth.sigma_m);
-                    }
-                    DepthBackend::Dog(dog) => {
-                        snapshot.depth.depth_m.assign(dog.depth_m());
-                        snapshot.depth.sigma_m.fill(0.0);
-                    }
-                }
+                snapshot.depth.depth_m.assign(&self.perception.depth_m());
+                snapshot.depth.sigma_m.assign(&self.perception.sigma_m());
                 self.depth_feed.publish();
             }
         }

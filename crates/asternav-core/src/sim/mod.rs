@@ -12,20 +12,33 @@
 //! Frame: the world frame has x forward along the course, y left and z up, in metres;
 //! z = 0 is the floor, on which poles and trunks stand.
 //!
-//! The renderer, vehicle and flight evaluation build on these types; they live elsewhere.
+//! - [`vehicle`] owns the simulated quadrotor: GUIDED velocity tracking, drift and gusts.
+//! - [`render`] owns what the coded-aperture camera sees: projector rays, visible dots
+//!   splatted with the PSF at their own depth, ambient light, noise, and the true depth.
+//! - [`flight`] owns one closed-loop flight and its outcome, driving any [`flight::Pilot`]:
+//!   the runtime's perception in this process (`inprocess`) or the unmodified
+//!   `asternav-onboard` over Zenoh and MAVLink (`sitl`), both with the `onboard` feature.
 
 use std::path::PathBuf;
 
+pub mod flight;
 mod geometry;
+#[cfg(feature = "onboard")]
+pub mod inprocess;
 pub mod material;
 pub mod presets;
+pub mod render;
 pub mod scene;
+#[cfg(feature = "onboard")]
+pub mod sitl;
 pub mod traversability;
+pub mod vehicle;
 
 pub use material::{Material, Texture};
 pub use presets::{PRESET_NAMES, preset};
 pub use scene::{Hit, Obstacle, Pose, Scene, Volume};
 pub use traversability::{Traversability, TraversabilityParams, traversability};
+pub use vehicle::{Vehicle, VehicleParams};
 
 /// The paper's robot: a 210 mm diagonal wheelbase (FACTS.md).
 pub const DRONE_DIAGONAL_M: f64 = 0.21;

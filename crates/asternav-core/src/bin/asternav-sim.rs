@@ -1,0 +1,308 @@
+//! `asternav-sim`: closed-loop flights in the simulator, in this process or with the
+//! unmodified `asternav-onboard` in the loop, and the preset scenes as files.
+//!
+//! `asternav eval flight` drives this binary and draws its report; the JSON it writes is the
+//! record of every flight.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+use serde::Serialize;
+
+use asternav_core::onboard::config::{Backend, OnboardConfig};
+use asternav_core::onboard::pipeline::load_bank;
+use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
+use asternav_core::sim::inprocess::InProcessPilot;
+use asternav_core::sim::render::{RenderOptions, Renderer};
+use asternav_core::sim::sitl::{SitlOptions, SitlPilot};
+use asternav_core::sim::{PRESET_NAMES, Scene, TraversabilityParams, preset, traversability};
+
+#[derive(Parser)]
+#[command(version, about = "AsterNav closed-loop simulator")]
+struct Cli {
+    #[command(subcommand)]
+    command: Commands,
+}
+
+#[derive(Subcommand)]
+enum Commands {
+    /// Fly scenes and write every flight's record as JSON.
+    Flight(FlightArgs),
+    /// Write a preset scene (the layout a seed gives) to a scene file.
+    Scene {
+        /// forest1, forest2, boxes or dark-objects.
+        preset: String,
+        /// The layout's seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The scene file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    Asternet,
+    Dog,
+}
+
+#[derive(clap::Args)]
+struct FlightArgs {
+    /// A preset (forest1, forest2, boxes, dark-objects), `all`, or a scene file; repeatable.
+    #[arg(long, required = true)]
+    scene: Vec<String>,
+    /// Flights per scene.
+    #[arg(long, default_value_t = 30)]
+    runs: u32,
+    /// Seed: a preset's layout, and flight i's noise, drift, gusts and start offset (seed + i).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Software in the loop: fly the unmodified asternav-onboard over Zenoh and MAVLink.
+    #[arg(long)]
+    sitl: bool,
+    /// The perception backend (default: the config's).
+    #[arg(long, value_enum)]
+    backend: Option<BackendArg>,
+    /// The runtime config whose perception, planner and control are flown (default: the
+    /// built-in defaults, as config/onboard.toml documents them).
+    #[arg(short = 'c', long)]
+    config: Option<PathBuf>,
+    /// The AsterNet model (overrides the config).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The asternav-onboard binary for --sitl (default: beside this one).
+    #[arg(long)]
+    onboard: Option<PathBuf>,
+    /// Longest flight, s.
+    #[arg(long)]
+    max_time: Option<f64>,
+    /// Where to write the flights' JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Print one JSON line per finished flight on stdout.
+    #[arg(long)]
+    progress: bool,
+    /// Folder for the runtime's log and config in --sitl (default: the system temp folder).
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct SceneReport {
+    name: String,
+    source: String,
+    traversability: f64,
+    ambient_lux: f64,
+    runs: u32,
+    successes: u32,
+    success_rate: f64,
+    failures: BTreeMap<String, u32>,
+    scene: Scene,
+    flights: Vec<FlightRecord>,
+}
+
+#[derive(Serialize)]
+struct Report {
+    mode: &'static str,
+    backend: &'static str,
+    seed: u64,
+    runs_per_scene: u32,
+    flight: FlightParams,
+    simulated_s: f64,
+    wall_s: f64,
+    real_time_factor: f64,
+    scenes: Vec<SceneReport>,
+}
+
+fn scenes(names: &[String], seed: u64) -> Result<Vec<(String, Scene)>> {
+    let mut out = Vec::new();
+    for name in names {
+        if name == "all" {
+            for preset_name in PRESET_NAMES {
+                out.push((
+                    format!("preset {preset_name}, seed {seed}"),
+                    preset(preset_name, seed)?,
+                ));
+            }
+        } else if PRESET_NAMES.contains(&name.as_str()) {
+            out.push((format!("preset {name}, seed {seed}"), preset(name, seed)?));
+        } else if Path::new(name).is_file() {
+            out.push((format!("file {name}"), Scene::load(name)?));
+        } else {
+            bail!(
+                "--scene {name:?} is neither a preset ({}), `all`, nor a scene file",
+                PRESET_NAMES.join(", ")
+            );
+        }
+    }
+    Ok(out)
+}
+
+fn runtime_config(args: &FlightArgs) -> Result<OnboardConfig> {
+    let mut config = match &args.config {
+        Some(path) => OnboardConfig::load(path)?,
+        None => OnboardConfig::default(),
+    };
+    if let Some(backend) = args.backend {
+        config.perception.backend = match backend {
+            BackendArg::Asternet => Backend::Asternet,
+            BackendArg::Dog => Backend::Dog,
+        };
+    }
+    if let Some(model) = &args.model {
+        config.perception.model.clone_from(model);
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+fn onboard_binary(args: &FlightArgs) -> Result<PathBuf> {
+    if let Some(path) = &args.onboard {
+        return Ok(path.clone());
+    }
+    let me = std::env::current_exe().context("locating asternav-sim")?;
+    let beside = me.with_file_name("asternav-onboard");
+    if beside.is_file() {
+        Ok(beside)
+    } else {
+        bail!(
+            "no asternav-onboard beside {} (build it, or pass --onboard)",
+            me.display()
+        )
+    }
+}
+
+fn run_flights(args: &FlightArgs) -> Result<()> {
+    if args.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let config = runtime_config(args)?;
+    let mut params = FlightParams::default();
+    if let Some(max_time) = args.max_time {
+        params.max_time_s = max_time;
+    }
+    params.validate()?;
+    let scenes = scenes(&args.scene, args.seed)?;
+    let bank = load_bank(config.optics.bank.as_deref())?;
+    let spec = bank.manifest.spec.clone().context(
+        "the simulator renders from the bank's optics spec, and this bank (a capture?) has none",
+    )?;
+    let mut renderer = Renderer::new(&spec, RenderOptions::default())?;
+    let mut pilot: Box<dyn Pilot> = if args.sitl {
+        let log_dir = args.log_dir.clone().unwrap_or_else(std::env::temp_dir);
+        std::fs::create_dir_all(&log_dir)
+            .with_context(|| format!("creating {}", log_dir.display()))?;
+        let options = SitlOptions {
+            onboard_binary: onboard_binary(args)?,
+            startup_timeout_s: 60.0,
+            log_path: log_dir.join(format!("asternav-sitl-{}.log", std::process::id())),
+        };
+        Box::new(SitlPilot::start(&config, renderer.size_px(), &options)?)
+    } else {
+        Box::new(InProcessPilot::open(&config, &bank)?)
+    };
+    let started = Instant::now();
+    let mut simulated_s = 0.0;
+    let mut reports = Vec::new();
+    let stdout = std::io::stdout();
+    for (source, scene) in scenes {
+        let measured = traversability(&scene, &TraversabilityParams::default())?;
+        let mut report = SceneReport {
+            name: scene.name.clone(),
+            source,
+            traversability: measured.value,
+            ambient_lux: scene.ambient_lux,
+            runs: args.runs,
+            successes: 0,
+            success_rate: 0.0,
+            failures: BTreeMap::new(),
+            scene: scene.clone(),
+            flights: Vec::new(),
+        };
+        for run in 0..args.runs {
+            let seed = args.seed.wrapping_add(u64::from(run));
+            let record = fly(&scene, &mut renderer, pilot.as_mut(), &params, seed)
+                .with_context(|| format!("{}: flight {run} (seed {seed})", scene.name))?;
+            simulated_s += record.duration_s;
+            if record.outcome.is_success() {
+                report.successes += 1;
+            } else {
+                *report.failures.entry(record.outcome.reason()).or_default() += 1;
+            }
+            if args.progress {
+                let line = serde_json::json!({
+                    "scene": scene.name,
+                    "run": run,
+                    "seed": seed,
+                    "outcome": record.outcome.reason(),
+                    "duration_s": record.duration_s,
+                });
+                let mut out = stdout.lock();
+                writeln!(out, "{line}")?;
+                out.flush()?;
+            }
+            report.flights.push(record);
+        }
+        report.success_rate = f64::from(report.successes) / f64::from(report.runs);
+        reports.push(report);
+    }
+    drop(pilot);
+    let wall_s = started.elapsed().as_secs_f64();
+    let report = Report {
+        mode: if args.sitl { "sitl" } else { "in-process" },
+        backend: match config.perception.backend {
+            Backend::Asternet => "asternet",
+            Backend::Dog => "dog",
+        },
+        seed: args.seed,
+        runs_per_scene: args.runs,
+        flight: params,
+        simulated_s,
+        wall_s,
+        real_time_factor: simulated_s / wall_s,
+        scenes: reports,
+    };
+    let text = serde_json::to_string(&report)?;
+    match &args.json {
+        Some(path) => {
+            if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent)
+                    .with_context(|| format!("creating {}", parent.display()))?;
+            }
+            std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+        }
+        None if !args.progress => println!("{text}"),
+        None => {}
+    }
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("ASTERNAV_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,zenoh=error")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let result = match &cli.command {
+        Commands::Flight(args) => run_flights(args),
+        Commands::Scene {
+            preset: name,
+            seed,
+            out,
+        } => preset(name, *seed)
+            .map_err(anyhow::Error::from)
+            .and_then(|scene| scene.save(out).map_err(anyhow::Error::from)),
+    };
+    if let Err(e) = result {
+        eprintln!("asternav-sim: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,425 @@
+//! The simulated quadrotor: ArduPilot-like GUIDED velocity tracking, and the imperfections
+//! the paper blames for its failed flights.
+//!
+//! The autopilot tracks the companion's body-frame velocity setpoint through a first-order
+//! response (time constant `response_time_s`) whose acceleration is limited separately in
+//! the horizontal and the vertical, and whose change of acceleration is jerk-limited, as
+//! Copter's position controller shapes GUIDED velocity commands. A setpoint older than
+//! `setpoint_timeout_s` (3 s in ArduPilot, FACTS.md) stops the vehicle.
+//!
+//! Two disturbances act on top of the tracked velocity, each an Ornstein–Uhlenbeck process
+//! drawn from the vehicle's own seed:
+//! - **drift**: the slowly wandering horizontal velocity error of optical-flow loiter (the
+//!   estimator's bias, so the vehicle drifts while believing it holds still);
+//! - **gusts**: the residual velocity error wind gusts leave before the controller rejects
+//!   them, faster and in all three axes (weaker vertically).
+//!
+//! The heading stays where the flight starts: the planner commands translation only.
+
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::scene::Pose;
+use crate::planner::VelocityCommand;
+
+/// How the simulated autopilot flies.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VehicleParams {
+    /// Time constant of the velocity response, s.
+    pub response_time_s: f64,
+    /// Horizontal acceleration limit, m/s² (Copter's `WPNAV_ACCEL` default, 2.5).
+    pub max_accel_mps2: f64,
+    /// Vertical acceleration limit, m/s² (`PILOT_ACCEL_Z` default, 2.5).
+    pub max_vertical_accel_mps2: f64,
+    /// Jerk limit, m/s³ (`PSC_JERK_XY` default, 5).
+    pub max_jerk_mps3: f64,
+    /// Age after which a setpoint no longer counts and the vehicle stops, s.
+    pub setpoint_timeout_s: f64,
+    /// Standard deviation of the optical-flow drift velocity, m/s.
+    pub drift_sd_mps: f64,
+    /// Correlation time of the drift, s.
+    pub drift_time_s: f64,
+    /// Standard deviation of the horizontal gust velocity error, m/s (vertical: a third).
+    pub gust_sd_mps: f64,
+    /// Correlation time of the gusts, s.
+    pub gust_time_s: f64,
+}
+
+impl Default for VehicleParams {
+    fn default() -> Self {
+        Self {
+            response_time_s: 0.35,
+            max_accel_mps2: 2.5,
+            max_vertical_accel_mps2: 2.5,
+            max_jerk_mps3: 5.0,
+            setpoint_timeout_s: 3.0,
+            drift_sd_mps: 0.05,
+            drift_time_s: 4.0,
+            gust_sd_mps: 0.08,
+            gust_time_s: 0.8,
+        }
+    }
+}
+
+impl VehicleParams {
+    /// Checks that every value is finite and in range; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("response_time_s", self.response_time_s),
+            ("max_accel_mps2", self.max_accel_mps2),
+            ("max_vertical_accel_mps2", self.max_vertical_accel_mps2),
+            ("max_jerk_mps3", self.max_jerk_mps3),
+            ("setpoint_timeout_s", self.setpoint_timeout_s),
+            ("drift_time_s", self.drift_time_s),
+            ("gust_time_s", self.gust_time_s),
+        ];
+        for (name, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(format!(
+                    "vehicle.{name} must be finite and > 0, got {value}"
+                ));
+            }
+        }
+        for (name, value) in [
+            ("drift_sd_mps", self.drift_sd_mps),
+            ("gust_sd_mps", self.gust_sd_mps),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(format!(
+                    "vehicle.{name} must be finite and >= 0, got {value}"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The vehicle's state.
+#[derive(Debug, Clone)]
+pub struct Vehicle {
+    params: VehicleParams,
+    position: Vector3<f64>,
+    yaw_rad: f64,
+    /// What the autopilot believes and tracks.
+    tracked: Vector3<f64>,
+    accel: Vector3<f64>,
+    drift: Vector3<f64>,
+    gust: Vector3<f64>,
+    /// The setpoint in the world frame and when it came.
+    setpoint: Option<(Vector3<f64>, f64)>,
+    time_s: f64,
+    rng: ChaCha8Rng,
+}
+
+impl Vehicle {
+    /// A vehicle hovering at `start`, its disturbances drawn from `seed`.
+    pub fn new(params: VehicleParams, start: &Pose, seed: u64) -> Result<Self, String> {
+        params.validate()?;
+        let position = Vector3::from(start.position_m);
+        if !(position.iter().all(|v| v.is_finite()) && start.yaw_rad.is_finite()) {
+            return Err(format!("start pose {start:?} is not finite"));
+        }
+        Ok(Self {
+            params,
+            position,
+            yaw_rad: start.yaw_rad,
+            tracked: Vector3::zeros(),
+            accel: Vector3::zeros(),
+            drift: Vector3::zeros(),
+            gust: Vector3::zeros(),
+            setpoint: None,
+            time_s: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
+    }
+
+    /// The autopilot receives a body-frame (FRD) velocity setpoint now. A non-finite one is
+    /// refused, as ArduPilot refuses it.
+    pub fn set_velocity(&mut self, command: VelocityCommand) {
+        if !command.is_finite() {
+            return;
+        }
+        let (sin, cos) = self.yaw_rad.sin_cos();
+        let forward = f64::from(command.forward_mps);
+        let right = f64::from(command.right_mps);
+        // Body right is world −left; body down is world −up.
+        let world = Vector3::new(
+            forward * cos + right * sin,
+            forward * sin - right * cos,
+            -f64::from(command.down_mps),
+        );
+        self.setpoint = Some((world, self.time_s));
+    }
+
+    /// Advances the vehicle by `dt_s`.
+    pub fn step(&mut self, dt_s: f64) {
+        let params = self.params;
+        let target = match self.setpoint {
+            Some((velocity, at)) if self.time_s - at <= params.setpoint_timeout_s => velocity,
+            _ => Vector3::zeros(),
+        };
+        let mut wanted = (target - self.tracked) / params.response_time_s;
+        limit_horizontal(&mut wanted, params.max_accel_mps2);
+        wanted.z = wanted.z.clamp(
+            -params.max_vertical_accel_mps2,
+            params.max_vertical_accel_mps2,
+        );
+        let change = wanted - self.accel;
+        let max_change = params.max_jerk_mps3 * dt_s;
+        self.accel += if change.norm() > max_change {
+            change * (max_change / change.norm())
+        } else {
+            change
+        };
+        // The jerk limit must not overshoot the target velocity within one step.
+        let next = self.tracked + self.accel * dt_s;
+        self.tracked = if (target - next).dot(&(target - self.tracked)) < 0.0 {
+            self.accel = Vector3::zeros();
+            target
+        } else {
+            next
+        };
+        ornstein_uhlenbeck(
+            &mut self.drift,
+            [params.drift_sd_mps, params.drift_sd_mps, 0.0],
+            params.drift_time_s,
+            dt_s,
+            &mut self.rng,
+        );
+        ornstein_uhlenbeck(
+            &mut self.gust,
+            [
+                params.gust_sd_mps,
+                params.gust_sd_mps,
+                params.gust_sd_mps / 3.0,
+            ],
+            params.gust_time_s,
+            dt_s,
+            &mut self.rng,
+        );
+        self.position += self.velocity() * dt_s;
+        self.time_s += dt_s;
+    }
+
+    /// Where the vehicle is and which way it points.
+    pub fn pose(&self) -> Pose {
+        Pose {
+            position_m: self.position.into(),
+            yaw_rad: self.yaw_rad,
+        }
+    }
+
+    /// Position, world frame.
+    pub fn position(&self) -> Vector3<f64> {
+        self.position
+    }
+
+    /// True velocity over the ground, world frame: tracked plus drift plus gust.
+    pub fn velocity(&self) -> Vector3<f64> {
+        self.tracked + self.drift + self.gust
+    }
+
+    /// Seconds since the start.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+}
+
+fn limit_horizontal(vector: &mut Vector3<f64>, limit: f64) {
+    let horizontal = vector.x.hypot(vector.y);
+    if horizontal > limit {
+        vector.x *= limit / horizontal;
+        vector.y *= limit / horizontal;
+    }
+}
+
+/// One exact step of an Ornstein–Uhlenbeck process with stationary deviations `sd`.
+fn ornstein_uhlenbeck(
+    state: &mut Vector3<f64>,
+    sd: [f64; 3],
+    time_s: f64,
+    dt_s: f64,
+    rng: &mut ChaCha8Rng,
+) {
+    let decay = (-dt_s / time_s).exp();
+    let spread = (1.0 - decay * decay).sqrt();
+    for (value, sd) in state.iter_mut().zip(sd) {
+        let n: f64 = StandardNormal.sample(rng);
+        *value = *value * decay + sd * spread * n;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn still() -> VehicleParams {
+        VehicleParams {
+            drift_sd_mps: 0.0,
+            gust_sd_mps: 0.0,
+            ..VehicleParams::default()
+        }
+    }
+
+    fn start() -> Pose {
+        Pose {
+            position_m: [0.0, 0.0, 1.0],
+            yaw_rad: 0.0,
+        }
+    }
+
+    fn forward(speed: f32) -> VelocityCommand {
+        VelocityCommand {
+            forward_mps: speed,
+            ..VelocityCommand::HOLD
+        }
+    }
+
+    #[test]
+    fn body_frame_maps_to_world_through_the_heading() {
+        let mut vehicle = Vehicle::new(
+            still(),
+            &Pose {
+                yaw_rad: std::f64::consts::FRAC_PI_2,
+                ..start()
+            },
+            0,
+        )
+        .unwrap();
+        // Facing +y (left of the course): forward is +y, right is +x, down is −z.
+        let command = VelocityCommand {
+            forward_mps: 1.0,
+            right_mps: 0.5,
+            down_mps: 0.25,
+        };
+        for step in 0..2000 {
+            if step % 100 == 0 {
+                vehicle.set_velocity(command);
+            }
+            vehicle.step(0.005);
+        }
+        let v = vehicle.velocity();
+        assert!((v - Vector3::new(0.5, 1.0, -0.25)).norm() < 1e-6, "{v}");
+    }
+
+    #[test]
+    fn response_lags_like_a_first_order_system_once_off_the_acceleration_limit() {
+        // 0.2 m/s keeps the first-order acceleration (0.57 m/s²) under every limit after the
+        // jerk-limited onset (0.11 s), so the velocity then closes e-fold per time constant.
+        let params = still();
+        let mut vehicle = Vehicle::new(params, &start(), 0).unwrap();
+        vehicle.set_velocity(forward(0.2));
+        let dt = 0.001;
+        let steps = |s: f64| (s / dt).round() as usize;
+        for _ in 0..steps(0.5) {
+            vehicle.step(dt);
+        }
+        let gap_a = 0.2 - vehicle.velocity().x;
+        for _ in 0..steps(params.response_time_s) {
+            vehicle.step(dt);
+        }
+        let gap_b = 0.2 - vehicle.velocity().x;
+        let ratio = gap_b / gap_a;
+        assert!((ratio - (-1.0f64).exp()).abs() < 0.02, "ratio {ratio}");
+    }
+
+    #[test]
+    fn a_large_step_is_acceleration_limited() {
+        let mut vehicle = Vehicle::new(still(), &start(), 0).unwrap();
+        vehicle.set_velocity(forward(10.0));
+        let mut previous = 0.0;
+        let mut peak: f64 = 0.0;
+        for _ in 0..1000 {
+            vehicle.step(0.001);
+            let v = vehicle.velocity().x;
+            peak = peak.max((v - previous) / 0.001);
+            previous = v;
+        }
+        assert!(peak <= 2.5 + 1e-9, "peak acceleration {peak}");
+        // After the jerk ramp (0.5 s to reach 2.5 m/s²) it accelerates at the limit.
+        assert!(peak > 2.49, "peak acceleration {peak}");
+    }
+
+    #[test]
+    fn a_stale_setpoint_stops_the_vehicle() {
+        let mut vehicle = Vehicle::new(still(), &start(), 0).unwrap();
+        vehicle.set_velocity(forward(1.0));
+        for _ in 0..2900 {
+            vehicle.step(0.001);
+        }
+        assert!((vehicle.velocity().x - 1.0).abs() < 1e-2);
+        // The setpoint expires at 3 s; by 8.8 s the velocity has decayed by e^(−5.8/0.35).
+        for _ in 0..5900 {
+            vehicle.step(0.001);
+        }
+        assert!(vehicle.velocity().norm() < 1e-6, "{}", vehicle.velocity());
+    }
+
+    #[test]
+    fn non_finite_setpoints_are_ignored() {
+        let mut vehicle = Vehicle::new(still(), &start(), 0).unwrap();
+        vehicle.set_velocity(forward(1.0));
+        vehicle.set_velocity(forward(f32::NAN));
+        for _ in 0..2900 {
+            vehicle.step(0.001);
+        }
+        assert!((vehicle.velocity().x - 1.0).abs() < 1e-2);
+    }
+
+    #[test]
+    fn drift_has_its_configured_spread_and_only_the_seed_decides_it() {
+        let params = VehicleParams {
+            gust_sd_mps: 0.0,
+            ..VehicleParams::default()
+        };
+        let run = |seed| {
+            let mut vehicle = Vehicle::new(params, &start(), seed).unwrap();
+            vehicle.set_velocity(VelocityCommand::HOLD);
+            let mut samples = Vec::new();
+            for step in 0..200_000 {
+                if step % 200 == 0 {
+                    vehicle.set_velocity(VelocityCommand::HOLD);
+                }
+                vehicle.step(0.01);
+                samples.push(vehicle.velocity().x);
+            }
+            (samples, vehicle.position())
+        };
+        let (samples, end) = run(7);
+        assert_eq!(run(7).1, end);
+        assert_ne!(run(8).1, end);
+        let mean = samples.iter().sum::<f64>() / samples.len() as f64;
+        let sd =
+            (samples.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / samples.len() as f64).sqrt();
+        // 2000 s is 500 correlation times: the sample deviation is within ~7 % of 0.05.
+        assert!((sd - 0.05).abs() < 0.008, "drift sd {sd}");
+        assert!(vehicle_z_is_untouched_by_drift(params));
+    }
+
+    fn vehicle_z_is_untouched_by_drift(params: VehicleParams) -> bool {
+        let mut vehicle = Vehicle::new(params, &start(), 3).unwrap();
+        for _ in 0..1000 {
+            vehicle.step(0.01);
+        }
+        vehicle.position().z == 1.0
+    }
+
+    #[test]
+    fn bad_parameters_are_named() {
+        let params = VehicleParams {
+            response_time_s: 0.0,
+            ..VehicleParams::default()
+        };
+        let error = Vehicle::new(params, &start(), 0).unwrap_err();
+        assert!(error.contains("vehicle.response_time_s"), "{error}");
+        let params = VehicleParams {
+            gust_sd_mps: f64::NAN,
+            ..VehicleParams::default()
+        };
+        assert!(params.validate().unwrap_err().contains("gust_sd_mps"));
+    }
+}

@@ -1,0 +1,165 @@
+"""Closed-loop flights (issue 7): ``asternav eval flight`` over ``asternav-sim``, in-process
+and with the unmodified ``asternav-onboard`` in the loop.
+
+The binaries come from ``ASTERNAV_SIM`` / ``ASTERNAV_ONBOARD`` (the Makefile sets them) or
+the cargo target folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from asternav import flight
+
+REPO = Path(__file__).resolve().parents[1].parent
+SITL_LIMIT_S = 120.0
+
+
+def sim_binary() -> Path:
+    try:
+        return flight.find_binary("asternav-sim")
+    except flight.FlightError as err:
+        pytest.fail(f"{err}")
+
+
+def wall_scene(path: Path, wall_y_m: float = 0.15) -> Path:
+    """A 6 m hall with one matte box 1.6 m ahead, a little left of the course."""
+    scene = {
+        "name": "wall",
+        "volume": {"min_m": [0.0, -2.5, 0.0], "max_m": [6.0, 2.5, 2.5]},
+        "start": {"position_m": [0.5, 0.0, 1.0], "yaw_rad": 0.0},
+        "goal_x_m": 5.0,
+        "ambient_lux": 0.001,
+        "obstacles": [
+            {
+                "kind": "box",
+                "center_m": [2.4, wall_y_m, 1.0],
+                "size_m": [0.4, 0.6, 2.0],
+                "material": {"albedo": 0.5, "texture": {"kind": "matte"}},
+            }
+        ],
+    }
+    path.write_text(json.dumps(scene))
+    return path
+
+
+def eval_flight(*args: str, timeout: float = SITL_LIMIT_S) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "ASTERNAV_SIM": str(sim_binary())}
+    return subprocess.run(
+        [sys.executable, "-m", "asternav.cli", "eval", "flight", "--quiet", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=REPO,
+    )
+
+
+def flights(report: Path) -> list[dict[str, Any]]:
+    record = json.loads((report / "flights.json").read_text())
+    return [f for scene in record["scenes"] for f in scene["flights"]]
+
+
+def test_eval_flight_writes_the_contract_json_and_a_report(tmp_path: Path) -> None:
+    scene = wall_scene(tmp_path / "wall.json")
+    out, report = tmp_path / "summary.json", tmp_path / "report"
+    done = eval_flight(
+        "--scene", str(scene), "--scene", "boxes", "--runs", "2", "--seed", "5",
+        "--max-time", "4", "--backend", "dog", "--json", str(out), "--report", str(report),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(out.read_text())
+    assert set(summary["scenes"]) == {"wall", "boxes"}
+    for scene_summary in summary["scenes"].values():
+        assert scene_summary["runs"] == 2
+        assert 0 <= scene_summary["successes"] <= 2
+        assert sum(scene_summary["failures"].values()) == 2 - scene_summary["successes"]
+        assert scene_summary["traversability"] > 0
+    # The wall scene's traversability is the simulator's AvoidBench measure, which the Rust
+    # tests check against hand-computed layouts; the boxes preset is within 3 % of 4.80.
+    assert abs(summary["scenes"]["boxes"]["traversability"] - 4.80) / 4.80 < 0.03
+    assert summary["backend"] == "dog"
+    assert summary["mode"] == "in-process"
+    text = (report / "report.md").read_text()
+    assert "| wall |" in text
+    assert "| boxes |" in text
+    assert (report / "wall.png").stat().st_size > 10_000
+    assert (report / "boxes.png").stat().st_size > 10_000
+    seeds = [f["seed"] for f in flights(report)]
+    assert seeds == [5, 6, 5, 6]
+
+
+def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
+    scene = wall_scene(tmp_path / "wall.json")
+    tracks = {}
+    for mode in ("in-process", "sitl"):
+        report = tmp_path / mode
+        extra = ["--sitl"] if mode == "sitl" else []
+        started = time.monotonic()
+        done = eval_flight(
+            "--scene", str(scene), "--runs", "1", "--seed", "3", "--max-time", "8",
+            "--report", str(report), *extra,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert time.monotonic() - started < SITL_LIMIT_S
+        (record,) = flights(report)
+        tracks[mode] = record
+    local, sitl = tracks["in-process"], tracks["sitl"]
+    assert local["outcome"] == sitl["outcome"], (local["outcome"], sitl["outcome"])
+    # Same frames, same code: the tracks differ only where a setpoint reached the simulated
+    # autopilot a tick late over the real links.
+    ticks = min(len(local["track"]), len(sitl["track"]))
+    gaps = [
+        max(abs(a - b) for a, b in zip(p["position_m"], q["position_m"], strict=True))
+        for p, q in zip(local["track"][:ticks], sitl["track"][:ticks], strict=True)
+    ]
+    assert max(gaps) < 0.15, max(gaps)
+    assert abs(len(local["track"]) - len(sitl["track"])) <= 10
+
+
+def test_bad_scenes_are_named(tmp_path: Path) -> None:
+    done = eval_flight("--scene", "meadow", "--runs", "1")
+    assert done.returncode == 2
+    assert "meadow" in done.stderr
+    assert "forest1" in done.stderr
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"name": "x", "volume": 3}')
+    done = eval_flight("--scene", str(broken), "--runs", "1")
+    assert done.returncode == 2
+    assert "broken.json" in done.stderr
+
+
+def test_summary_counts_against_a_hand_made_record() -> None:
+    def run(kind: str, duration: float) -> dict[str, Any]:
+        return {"outcome": {"kind": kind}, "duration_s": duration, "track": []}
+
+    record = {
+        "mode": "in-process", "backend": "asternet", "seed": 7, "real_time_factor": 2.0,
+        "wall_s": 10.0, "simulated_s": 20.0,
+        "scenes": [{
+            "name": "boxes", "source": "preset boxes, seed 7", "runs": 3, "successes": 2,
+            "success_rate": 2 / 3, "traversability": 4.8, "ambient_lux": 0.001,
+            "failures": {"collision: box": 1},
+            "flights": [run("success", 10.0), run("success", 8.0), run("collision", 2.0)],
+        }],
+    }  # fmt: skip
+    result = flight.summary(record)
+    assert result["runs"] == 3
+    assert result["successes"] == 2
+    assert result["scenes"]["boxes"]["mean_duration_s"] == pytest.approx(20.0 / 3)
+    table = flight.markdown(result)
+    assert "| boxes | 4.80 (4.80) | 0.001 lux (indoor) | 2/3 (66.7%) | 90% |" in table
+    assert "- boxes: 1 x collision: box" in table
+
+
+def test_a_missing_simulator_says_where_it_looked(tmp_path: Path) -> None:
+    with pytest.raises(flight.FlightError, match="make onboard"):
+        flight.find_binary("asternav-sim", tmp_path / "nope")

@@ -1,0 +1,256 @@
+"""``asternav eval flight``: the paper's Table I in simulation.
+
+Runs ``asternav-sim flight`` (the Rust simulator: renderer, vehicle and either the runtime's
+perception in-process or the unmodified ``asternav-onboard`` in the loop), follows its
+progress, and writes the summary JSON and a report folder: ``report.md`` with the success
+rate per scene (scene, traversability, ambient light, SR) and the failure reasons, a
+top-down plot of every scene's trajectories and collisions, and ``flights.json`` with every
+flight's full record.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from asternav.optics import AsterNavError
+
+SCENE_NAMES = ("forest1", "forest2", "boxes", "dark-objects")
+#: The paper's Table I, for the report's comparison column: scene, traversability, SR.
+PAPER_TABLE_I = {
+    "forest1": (18.30, "outdoor", 1.0),
+    "forest2": (8.20, "outdoor", 1.0),
+    "boxes": (4.80, "indoor", 0.90),
+    "dark-objects": (3.50, "indoor", 0.90),
+}
+
+
+class FlightError(AsterNavError):
+    """The simulator could not be found or failed."""
+
+
+def find_binary(name: str, explicit: Path | None = None) -> Path:
+    """``explicit``, else ``$ASTERNAV_SIM`` (for ``asternav-sim``), else the cargo target
+    folder (``$CARGO_TARGET_DIR`` or ``./target``), release before debug."""
+    candidates: list[Path] = []
+    if explicit is not None:
+        candidates.append(explicit)
+    else:
+        variable = "ASTERNAV_" + name.removeprefix("asternav-").upper()
+        if os.environ.get(variable):
+            candidates.append(Path(os.environ[variable]))
+        target = Path(os.environ.get("CARGO_TARGET_DIR", "target"))
+        candidates += [target / "release" / name, target / "debug" / name]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise FlightError(
+        f"{name} is not built (looked at {', '.join(str(p) for p in candidates)}); "
+        "run `make onboard` or pass its path"
+    )
+
+
+@dataclass(frozen=True)
+class FlightOptions:
+    """What ``asternav eval flight`` flies."""
+
+    scenes: Sequence[str]
+    runs: int
+    seed: int
+    sitl: bool = False
+    backend: str | None = None
+    model: Path | None = None
+    config: Path | None = None
+    max_time_s: float | None = None
+    binary: Path | None = None
+    progress: bool = True
+
+
+def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
+    """Runs the simulator and returns its full record (every flight, with its track)."""
+    binary = find_binary("asternav-sim", options.binary)
+    record_path = work / "flights.json"
+    command = [str(binary), "flight", "--runs", str(options.runs), "--seed", str(options.seed)]
+    command += ["--json", str(record_path), "--progress", "--log-dir", str(work)]
+    for scene in options.scenes:
+        command += ["--scene", scene]
+    if options.sitl:
+        command.append("--sitl")
+    for flag, value in (
+        ("--backend", options.backend),
+        ("--model", options.model),
+        ("-c", options.config),
+        ("--max-time", options.max_time_s),
+    ):
+        if value is not None:
+            command += [flag, str(value)]
+    total = options.runs * sum(len(SCENE_NAMES) if s == "all" else 1 for s in options.scenes)
+    from tqdm import tqdm
+
+    with (
+        tempfile.TemporaryFile(mode="w+") as stderr,
+        tqdm(total=total, unit="flight", disable=not options.progress) as bar,
+    ):
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True)
+        assert process.stdout is not None
+        successes = 0
+        for line in process.stdout:
+            event = json.loads(line)
+            successes += event["outcome"] == "success"
+            bar.set_postfix_str(f"{event['scene']} {successes}/{bar.n + 1} ok")
+            bar.update(1)
+        status = process.wait()
+        stderr.seek(0)
+        log = stderr.read().strip()
+    if status != 0:
+        raise FlightError(log or f"{binary} exited with status {status}")
+    loaded: dict[str, Any] = json.loads(record_path.read_text())
+    return loaded
+
+
+def summary(record: dict[str, Any]) -> dict[str, Any]:
+    """The contract's JSON: per scene ``runs``, ``successes``, ``traversability`` and the
+    failure reasons, plus how the flights were flown."""
+    scenes = {}
+    for scene in record["scenes"]:
+        scenes[scene["name"]] = {
+            "source": scene["source"],
+            "runs": scene["runs"],
+            "successes": scene["successes"],
+            "success_rate": scene["success_rate"],
+            "traversability": scene["traversability"],
+            "ambient_lux": scene["ambient_lux"],
+            "failures": scene["failures"],
+            "mean_duration_s": sum(f["duration_s"] for f in scene["flights"]) / scene["runs"],
+        }
+    runs = sum(s["runs"] for s in scenes.values())
+    successes = sum(s["successes"] for s in scenes.values())
+    return {
+        "mode": record["mode"],
+        "backend": record["backend"],
+        "seed": record["seed"],
+        "runs": runs,
+        "successes": successes,
+        "success_rate": successes / runs if runs else 0.0,
+        "real_time_factor": record["real_time_factor"],
+        "wall_s": record["wall_s"],
+        "simulated_s": record["simulated_s"],
+        "scenes": scenes,
+    }
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """Table I with the paper's numbers beside ours, then the failure reasons."""
+    lines = [
+        f"# Closed-loop flights: {result['backend']}, {result['mode']}, seed {result['seed']}",
+        "",
+        "| Scene | Traversability (paper) | Ambient light | SR | Paper SR |",
+        "|---|---|---|---|---|",
+    ]
+    for name, scene in result["scenes"].items():
+        paper = PAPER_TABLE_I.get(name)
+        paper_t = f" ({paper[0]:.2f})" if paper else ""
+        paper_sr = f"{paper[2]:.0%}" if paper else "-"
+        lux = scene["ambient_lux"]
+        light = f"{lux:g} lux ({'indoor' if lux < 0.01 else 'outdoor'})"
+        lines.append(
+            f"| {name} | {scene['traversability']:.2f}{paper_t} | {light} | "
+            f"{scene['successes']}/{scene['runs']} ({scene['success_rate']:.1%}) | {paper_sr} |"
+        )
+    lines += [
+        "",
+        f"Overall: {result['successes']}/{result['runs']} ({result['success_rate']:.1%}); "
+        "the paper: 43/45 (95.5 %).",
+        f"Simulated {result['simulated_s']:.0f} s of flight in {result['wall_s']:.0f} s "
+        f"(real-time factor {result['real_time_factor']:.2f}).",
+        "",
+        "## Failures",
+        "",
+    ]
+    failures = [(n, r, c) for n, s in result["scenes"].items() for r, c in s["failures"].items()]
+    if not failures:
+        lines.append("None.")
+    for name, reason, count in failures:
+        lines.append(f"- {name}: {count} x {reason}")
+    lines += ["", "Top-down trajectories: `<scene>.png` (green: success, red: failure)."]
+    return "\n".join(lines) + "\n"
+
+
+def draw_scene(scene_record: dict[str, Any], out: Path) -> None:
+    """Top-down view: obstacles, the goal line, every trajectory, and where each failed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    scene = scene_record["scene"]
+    (x0, y0, _), (x1, y1, _) = scene["volume"]["min_m"], scene["volume"]["max_m"]
+    figure, axes = plt.subplots(figsize=(10, 10 * (y1 - y0) / (x1 - x0) + 1.2))
+    for obstacle in scene["obstacles"]:
+        color = "0.25" if obstacle["material"]["albedo"] < 0.1 else "0.6"
+        if obstacle["kind"] == "pole":
+            axes.add_patch(Circle(obstacle["base_m"], obstacle["diameter_m"] / 2, color=color))
+        elif obstacle["kind"] == "rope":
+            (ax, ay, _), (bx, by, _) = obstacle["start_m"], obstacle["end_m"]
+            axes.plot([ax, bx], [ay, by], color="tab:brown", linewidth=1)
+        else:
+            import math
+
+            (cx, cy, _), (sx, sy, _) = obstacle["center_m"], obstacle["size_m"]
+            yaw = obstacle.get("yaw_rad", 0.0)
+            c, s = math.cos(yaw), math.sin(yaw)
+            corners = [
+                (dx * sx / 2, dy * sy / 2) for dx, dy in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+            ]
+            axes.add_patch(
+                Polygon([(cx + c * u - s * v, cy + s * u + c * v) for u, v in corners], color=color)
+            )
+    axes.axvline(scene["goal_x_m"], color="tab:green", linestyle="--", linewidth=1)
+    for flight in scene_record["flights"]:
+        xs = [p["position_m"][0] for p in flight["track"]] + [flight["end_m"][0]]
+        ys = [p["position_m"][1] for p in flight["track"]] + [flight["end_m"][1]]
+        ok = flight["outcome"]["kind"] == "success"
+        axes.plot(xs, ys, color="tab:green" if ok else "tab:red", linewidth=0.8, alpha=0.7)
+        if not ok:
+            axes.plot(xs[-1], ys[-1], marker="x", color="tab:red", markersize=8)
+    axes.set_xlim(x0, x1)
+    axes.set_ylim(y0, y1)
+    axes.set_aspect("equal")
+    axes.set_xlabel("x (m, along the course)")
+    axes.set_ylabel("y (m, left)")
+    axes.set_title(
+        f"{scene_record['name']}: {scene_record['successes']}/{scene_record['runs']} "
+        f"(traversability {scene_record['traversability']:.2f})"
+    )
+    figure.tight_layout()
+    figure.savefig(out, dpi=110)
+    plt.close(figure)
+
+
+def write_report(record: dict[str, Any], result: dict[str, Any], folder: Path) -> None:
+    """``report.md``, one PNG per scene and ``flights.json``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "report.md").write_text(markdown(result))
+    (folder / "flights.json").write_text(json.dumps(record))
+    for scene in record["scenes"]:
+        draw_scene(scene, folder / f"{scene['name']}.png")
+
+
+def run(options: FlightOptions, json_out: Path | None, report: Path | None) -> dict[str, Any]:
+    """Flies, then writes the summary JSON and the report; returns the summary."""
+    with tempfile.TemporaryDirectory(prefix="asternav-flight-") as work:
+        record = simulate(options, Path(work))
+    result = summary(record)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=2) + "\n")
+    if report is not None:
+        write_report(record, result, report)
+    return result
