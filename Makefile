@@ -21,7 +21,7 @@ FLIGHT_RUNS ?= 5
 ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
 
 .PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly flight \
-	flight-table dataset bench bench-onboard model fig8 test test-rust test-python lint
+	flight-table figures dataset bench bench-onboard model fig8 test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -91,6 +91,9 @@ model: install ## train, export and evaluate the lite model from scratch (about 
 	cp $(MODEL_RUN)/config.toml $(basename $(MODEL)).config.toml
 	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 512 \
 		--json $(basename $(MODEL)).eval.json --report $(basename $(MODEL)).report
+
+figures: install ## the paper's benchtop Figs. 6, 7, 8 and 10 (asternav eval bench, about 5 min); out/figures
+	$(BIN)/asternav eval bench --json $(OUT)/figures/figures.json --report $(OUT)/figures
 
 FIG8 := $(OUT)/fig8
 FIG8_EVAL := --bank $(OUT)/banks/coded --count 128 --synth-config configs/synth-physical.toml --quiet

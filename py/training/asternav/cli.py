@@ -258,6 +258,43 @@ def _eval_flight(args: argparse.Namespace) -> int:
     return 0
 
 
+def _aperture_model(text: str) -> tuple[str, Path]:
+    aperture, sep, path = text.partition("=")
+    if not sep or aperture not in ("coded", "open", "pinhole") or not path:
+        raise argparse.ArgumentTypeError(
+            f"expected APERTURE=M.onnx (coded/open/pinhole), got {text!r}"
+        )
+    return aperture, Path(path)
+
+
+def _eval_bench(args: argparse.Namespace) -> int:
+    from asternav import bench
+
+    models = dict(args.model) if args.model else {"coded": Path("models/asternet-lite.onnx")}
+    for aperture, path in models.items():
+        if not path.is_file():
+            raise optics.ConfigError(f"--model {aperture}={path}: no such file")
+    figures = [f.strip() for f in args.figures.split(",")]
+    unknown = set(figures) - {"6", "7", "8", "10"}
+    if unknown:
+        raise optics.ConfigError(f"--figures: unknown {sorted(unknown)} (choose from 6,7,8,10)")
+    from asternav import evaluate
+
+    options = bench.BenchOptions(
+        models=models,
+        seed=evaluate.DEFAULT_TEST_SEED if args.seed is None else args.seed,
+        count=args.count,
+        benchtop_frames=args.benchtop_frames,
+        figures=figures,
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    result = bench.run(options)
+    bench.write(result, args.json, args.report)
+    print(bench.markdown(result), end="")
+    return 0
+
+
 def _compare(args: argparse.Namespace) -> int:
     from asternav import evaluate
 
@@ -495,7 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluator.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluator.set_defaults(run=_eval)
-    evaluations = evaluator.add_subparsers(dest="evaluation", metavar="{flight}")
+    evaluations = evaluator.add_subparsers(dest="evaluation", metavar="{flight,bench}")
     flights = evaluations.add_parser(
         "flight",
         help="closed-loop flights in the simulator: Table I (needs `make sim`)",
@@ -530,6 +567,36 @@ def build_parser() -> argparse.ArgumentParser:
     flights.add_argument("--report", type=Path, default=None, help="report folder to write")
     flights.add_argument("--quiet", action="store_true", help="no progress bar")
     flights.set_defaults(run=_eval_flight)
+    benchtop = evaluations.add_parser(
+        "bench",
+        help="the paper's benchtop figures 6, 7, 8 and 10 on simulated banks",
+        description="Apertures (Fig. 6), Z_F/Z_B/focus distance (Fig. 7), methods (Fig. 8) and "
+        "emitter pose (Fig. 10), as Markdown and PNG plots.",
+    )
+    benchtop.add_argument(
+        "--model",
+        type=_aperture_model,
+        action="append",
+        default=None,
+        metavar="APERTURE=M.onnx",
+        help="an AsterNet per aperture, repeatable (default coded=models/asternet-lite.onnx)",
+    )
+    benchtop.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=None,
+        help="generator seed (default: the shipped model's held-out test seed)",
+    )
+    benchtop.add_argument("--count", type=_positive_int, default=32, help="frames per evaluation")
+    benchtop.add_argument(
+        "--benchtop-frames", type=_positive_int, default=2, help="frames per (Z_F, Z_B) pair"
+    )
+    benchtop.add_argument("--figures", default="6,7,8,10", help="which figures (6,7,8,10)")
+    benchtop.add_argument("--threads", type=_positive_int, default=None, help="ORT threads")
+    benchtop.add_argument("--json", type=Path, default=None, help="numbers JSON to write")
+    benchtop.add_argument("--report", type=Path, default=None, help="report folder to write")
+    benchtop.add_argument("--quiet", action="store_true", help="no progress bar")
+    benchtop.set_defaults(run=_eval_bench)
 
     compare = commands.add_parser(
         "compare", help="table and bar chart of several `asternav eval --json` results"
