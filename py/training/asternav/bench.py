@@ -348,16 +348,18 @@ def draw(result: Mapping[str, Any], folder: Path) -> list[Path]:
                 if method not in methods:
                     continue
                 grid = methods[method]["grid"]
-                for z_f in sorted({row["z_f_m"] for row in grid}):
+                planes = sorted({row["z_f_m"] for row in grid})
+                for index, z_f in enumerate(planes):
                     rows = sorted((r for r in grid if r["z_f_m"] == z_f), key=lambda r: r["z_b_m"])
                     ax.plot(
                         [r["z_b_m"] for r in rows],
                         [r["l1_m"] for r in rows],
                         style,
                         marker=".",
+                        color=plt.get_cmap("viridis")(index / max(len(planes) - 1, 1)),
                         label=f"{method} Z_F {z_f:g}",
                     )
-            ax.set_title(aperture)
+            ax.set_title(f"{aperture} (dashed: template matching, solid: AsterNet)", fontsize=9)
             ax.set_xlabel("Z_B (m)")
             ax.set_ylabel("l1 (m)")
         np.atleast_1d(axes)[-1].legend(fontsize=6, ncol=2)
