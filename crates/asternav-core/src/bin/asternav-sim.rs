@@ -13,8 +13,13 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use serde::Serialize;
 
+use asternav_core::bank::PsfBank;
+use asternav_core::image_io::write_gray16_png;
 use asternav_core::onboard::config::{Backend, OnboardConfig};
-use asternav_core::onboard::pipeline::load_bank;
+use asternav_core::onboard::perception::{FIRST_FRAME_STEP_S, Perception};
+use asternav_core::onboard::pipeline::{Failsafe, load_bank};
+use ndarray::{Array2, ArrayView2};
+use rand::SeedableRng;
 use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
 use asternav_core::sim::inprocess::InProcessPilot;
 use asternav_core::sim::render::{RenderOptions, Renderer};
@@ -32,6 +37,9 @@ struct Cli {
 enum Commands {
     /// Fly scenes and write every flight's record as JSON.
     Flight(FlightArgs),
+    /// Render one frame of a scene, its true depth, and what the configured perception and
+    /// planner make of it, into a folder of 16-bit PNGs and a JSON summary.
+    Render(RenderArgs),
     /// Write a preset scene (the layout a seed gives) to a scene file.
     Scene {
         /// forest1, forest2, boxes or dark-objects.
@@ -92,6 +100,35 @@ struct FlightArgs {
     log_dir: Option<PathBuf>,
 }
 
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// A preset or a scene file.
+    #[arg(long)]
+    scene: String,
+    /// The preset's layout seed, and the sensor noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera position x,y,z in the world frame, m (default: the scene's start).
+    #[arg(long, value_delimiter = ',')]
+    at: Option<Vec<f64>>,
+    /// Heading, radians counter-clockwise from +x (default: the start's).
+    #[arg(long)]
+    yaw: Option<f64>,
+    /// The perception backend (default: the config's).
+    #[arg(long, value_enum)]
+    backend: Option<BackendArg>,
+    /// The runtime config whose perception and planner run on the frame.
+    #[arg(short = 'c', long)]
+    config: Option<PathBuf>,
+    /// The AsterNet model (overrides the config).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The folder to write: image.png (linear, 65535 = white), depth_true.png and
+    /// depth_estimated.png (mm), render.json.
+    #[arg(long)]
+    out: PathBuf,
+}
+
 #[derive(Serialize)]
 struct SceneReport {
     name: String,
@@ -143,22 +180,81 @@ fn scenes(names: &[String], seed: u64) -> Result<Vec<(String, Scene)>> {
     Ok(out)
 }
 
-fn runtime_config(args: &FlightArgs) -> Result<OnboardConfig> {
-    let mut config = match &args.config {
+fn runtime_config(
+    path: Option<&Path>,
+    backend: Option<BackendArg>,
+    model: Option<&Path>,
+) -> Result<OnboardConfig> {
+    let mut config = match path {
         Some(path) => OnboardConfig::load(path)?,
         None => OnboardConfig::default(),
     };
-    if let Some(backend) = args.backend {
+    if let Some(backend) = backend {
         config.perception.backend = match backend {
             BackendArg::Asternet => Backend::Asternet,
             BackendArg::Dog => Backend::Dog,
         };
     }
-    if let Some(model) = &args.model {
-        config.perception.model.clone_from(model);
+    if let Some(model) = model {
+        config.perception.model = model.to_path_buf();
     }
     config.validate()?;
     Ok(config)
+}
+
+/// The bank the config names (or the default coded bank) and a renderer of its optics.
+fn bank_and_renderer(config: &OnboardConfig) -> Result<(PsfBank, Renderer)> {
+    let bank = load_bank(config.optics.bank.as_deref())?;
+    let spec = bank.manifest.spec.clone().context(
+        "the simulator renders from the bank's optics spec, and this bank (a capture?) has none",
+    )?;
+    let renderer = Renderer::new(&spec, RenderOptions::default())?;
+    Ok((bank, renderer))
+}
+
+fn millimetres(depth_m: ArrayView2<'_, f32>) -> Array2<u16> {
+    depth_m.mapv(|z| (z * 1000.0).round().clamp(0.0, 65535.0) as u16)
+}
+
+fn render_frame(args: &RenderArgs) -> Result<()> {
+    let config = runtime_config(args.config.as_deref(), args.backend, args.model.as_deref())?;
+    let (_, scene) = scenes(std::slice::from_ref(&args.scene), args.seed)?
+        .pop()
+        .context("no scene")?;
+    let (bank, mut renderer) = bank_and_renderer(&config)?;
+    let mut pose = scene.start;
+    if let Some(at) = &args.at {
+        let [x, y, z] = at[..] else {
+            bail!("--at takes x,y,z, got {} values", at.len());
+        };
+        pose.position_m = [x, y, z];
+    }
+    if let Some(yaw) = args.yaw {
+        pose.yaw_rad = yaw;
+    }
+    let mut frame = renderer.new_frame();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    renderer.render(&scene, &pose, &mut rng, &mut frame)?;
+    let mut perception = Perception::open(&config, &bank)?;
+    let (command, failure) = perception.perceive(&frame.image.view(), FIRST_FRAME_STEP_S);
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let image = frame.image.mapv(|v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16);
+    write_gray16_png(&args.out.join("image.png"), &image)?;
+    write_gray16_png(&args.out.join("depth_true.png"), &millimetres(frame.depth_m.view()))?;
+    write_gray16_png(
+        &args.out.join("depth_estimated.png"),
+        &millimetres(perception.depth_m()),
+    )?;
+    let summary = serde_json::json!({
+        "scene": scene.name,
+        "pose": pose,
+        "backend": perception.backend().name(),
+        "command_frd_mps": [command.forward_mps, command.right_mps, command.down_mps],
+        "failsafe": failure.map(Failsafe::name),
+    });
+    std::fs::write(args.out.join("render.json"), format!("{summary:#}\n"))?;
+    println!("{summary}");
+    Ok(())
 }
 
 fn onboard_binary(args: &FlightArgs) -> Result<PathBuf> {
@@ -181,18 +277,14 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
     if args.runs == 0 {
         bail!("--runs must be at least 1");
     }
-    let config = runtime_config(args)?;
+    let config = runtime_config(args.config.as_deref(), args.backend, args.model.as_deref())?;
     let mut params = FlightParams::default();
     if let Some(max_time) = args.max_time {
         params.max_time_s = max_time;
     }
     params.validate()?;
     let scenes = scenes(&args.scene, args.seed)?;
-    let bank = load_bank(config.optics.bank.as_deref())?;
-    let spec = bank.manifest.spec.clone().context(
-        "the simulator renders from the bank's optics spec, and this bank (a capture?) has none",
-    )?;
-    let mut renderer = Renderer::new(&spec, RenderOptions::default())?;
+    let (bank, mut renderer) = bank_and_renderer(&config)?;
     let mut pilot: Box<dyn Pilot> = if args.sitl {
         let log_dir = args.log_dir.clone().unwrap_or_else(std::env::temp_dir);
         std::fs::create_dir_all(&log_dir)
@@ -293,6 +385,7 @@ fn main() {
         .init();
     let result = match &cli.command {
         Commands::Flight(args) => run_flights(args),
+        Commands::Render(args) => render_frame(args),
         Commands::Scene {
             preset: name,
             seed,
