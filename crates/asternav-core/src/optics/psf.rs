@@ -129,8 +129,7 @@ impl FinePsf {
     /// centre pixel's centre, each in −0.5..=0.5. The kernel is energy-normalised.
     pub fn kernel(&self, offset_px: (f64, f64)) -> Kernel {
         let (rows, cols) = self.values.dim();
-        let half_extent = rows.max(cols) as f64 * self.pitch_px / 2.0;
-        let radius = (half_extent + 4.0 * self.sigma_px + 1.0).ceil() as usize;
+        let radius = self.kernel_radius();
         let size = 2 * radius + 1;
         let weights_y = interval_weights(
             size,
@@ -152,6 +151,14 @@ impl FinePsf {
         let total = integrated.sum();
         let values = integrated.mapv(|v| (v / total) as f32);
         Kernel { values, radius }
+    }
+
+    /// Half-size r of every kernel this PSF gives, whatever the offset: the fine grid's
+    /// half extent plus four σ of blur plus the pixel a sub-pixel offset can move it by.
+    pub fn kernel_radius(&self) -> usize {
+        let (rows, cols) = self.values.dim();
+        let half_extent = rows.max(cols) as f64 * self.pitch_px / 2.0;
+        (half_extent + 4.0 * self.sigma_px + 1.0).ceil() as usize
     }
 }
 

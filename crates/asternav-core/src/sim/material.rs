@@ -42,10 +42,16 @@ impl Material {
 
     /// Albedo at a surface point (world frame, metres), clamped to [0, 1].
     pub fn albedo_at(&self, point_m: &Vector3<f64>) -> f64 {
+        self.albedo_with(point_m, &mut LatticeCell::default())
+    }
+
+    /// [`Self::albedo_at`], taking the texture's lattice values from `cell` when the point
+    /// lies in the cell it holds, and leaving them there for the next point.
+    pub(crate) fn albedo_with(&self, point_m: &Vector3<f64>, cell: &mut LatticeCell) -> f64 {
         match self.texture {
             Texture::Matte => self.albedo,
             Texture::Textured { contrast, scale_m } => {
-                let n = value_noise(&(point_m / scale_m));
+                let n = cell.value_noise(&(point_m / scale_m));
                 (self.albedo * (1.0 + contrast * n)).clamp(0.0, 1.0)
             }
         }
@@ -77,31 +83,51 @@ impl Material {
     }
 }
 
-/// Smoothly interpolated lattice noise in [−1, 1].
-fn value_noise(p: &Vector3<f64>) -> f64 {
-    let cell = p.map(f64::floor);
-    let frac = p - cell;
-    let smooth = frac.map(|f| f * f * (3.0 - 2.0 * f));
-    let mut acc = 0.0;
-    for corner in 0..8_u8 {
-        let offset = [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1];
-        let mut weight = 1.0;
-        let mut key = [0_i64; 3];
-        for axis in 0..3 {
-            let bit = offset[axis];
-            // Lattice coordinates of any plausible scene fit easily in i64.
-            #[allow(clippy::cast_possible_truncation)]
-            let base = cell[axis] as i64;
-            key[axis] = base + i64::from(bit);
-            weight *= if bit == 1 {
-                smooth[axis]
-            } else {
-                1.0 - smooth[axis]
-            };
+/// The lattice values at the corners of the last noise cell evaluated. Neighbouring pixels
+/// of a textured surface mostly fall in one cell (a cell spans centimetres, a pixel's
+/// footprint about a millimetre), so a renderer that keeps one per row of pixels hashes
+/// each cell once instead of once per pixel. The values depend on the cell alone, so any
+/// material may share it, and results are the same as without it.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct LatticeCell {
+    held: Option<([i64; 3], [f64; 8])>,
+}
+
+impl LatticeCell {
+    /// Smoothly interpolated lattice noise in [−1, 1].
+    fn value_noise(&mut self, p: &Vector3<f64>) -> f64 {
+        let cell = p.map(f64::floor);
+        let frac = p - cell;
+        let smooth = frac.map(|f| f * f * (3.0 - 2.0 * f));
+        // Lattice coordinates of any plausible scene fit easily in i64.
+        #[allow(clippy::cast_possible_truncation)]
+        let base = [cell[0] as i64, cell[1] as i64, cell[2] as i64];
+        let values = match self.held {
+            Some((held, values)) if held == base => values,
+            _ => {
+                let values = std::array::from_fn(|corner| {
+                    lattice_value(std::array::from_fn(|axis| {
+                        base[axis] + i64::from((corner >> axis) as u8 & 1)
+                    }))
+                });
+                self.held = Some((base, values));
+                values
+            }
+        };
+        let mut acc = 0.0;
+        for (corner, value) in values.iter().enumerate() {
+            let mut weight = 1.0;
+            for axis in 0..3 {
+                weight *= if (corner >> axis) & 1 == 1 {
+                    smooth[axis]
+                } else {
+                    1.0 - smooth[axis]
+                };
+            }
+            acc += weight * value;
         }
-        acc += weight * lattice_value(key);
+        acc
     }
-    acc
 }
 
 /// A fixed pseudo-random value in [−1, 1] per lattice point (SplitMix64 finaliser).
@@ -145,5 +171,35 @@ mod tests {
         assert!(spread > 0.1, "texture too flat: {spread}");
         // Deterministic: the same point gives the same albedo.
         assert_eq!(m.albedo_at(&p), m.albedo_at(&p));
+    }
+
+    #[test]
+    fn a_held_cell_gives_the_same_albedo() {
+        // A walk that stays in cells for a while, crosses them, and switches materials
+        // (with other scales, so other cells) gives what fresh evaluation gives.
+        let coarse = Material {
+            albedo: 0.3,
+            texture: Texture::Textured {
+                contrast: 0.5,
+                scale_m: 0.05,
+            },
+        };
+        let fine = Material {
+            albedo: 0.5,
+            texture: Texture::Textured {
+                contrast: 0.9,
+                scale_m: 0.013,
+            },
+        };
+        let mut cell = LatticeCell::default();
+        for i in 0..3000 {
+            let p = Vector3::new(
+                1.0 + f64::from(i) * 0.001,
+                -0.4 + f64::from(i % 7) * 0.002,
+                f64::from(i / 500) * 0.03,
+            );
+            let material = if i % 400 < 300 { &coarse } else { &fine };
+            assert_eq!(material.albedo_with(&p, &mut cell), material.albedo_at(&p));
+        }
     }
 }

@@ -8,22 +8,29 @@
 //! - [`mod@traversability`] owns the AvoidBench traversability measure of a scene.
 //! - [`presets`] owns the seeded generators of the paper's four scenes (Table I), each
 //!   tuned to its traversability.
+//! - [`render`] owns the physically based renderer: what the coded-aperture camera sees
+//!   of a scene under the dot projector, and the true depth, independent of the training
+//!   generator.
 //!
 //! Frame: the world frame has x forward along the course, y left and z up, in metres;
 //! z = 0 is the floor, on which poles and trunks stand.
 //!
-//! The renderer, vehicle and flight evaluation build on these types; they live elsewhere.
+//! The vehicle and flight evaluation build on these types; they live elsewhere.
 
 use std::path::PathBuf;
 
 mod geometry;
 pub mod material;
 pub mod presets;
+pub mod render;
 pub mod scene;
 pub mod traversability;
 
 pub use material::{Material, Texture};
 pub use presets::{PRESET_NAMES, preset};
+pub use render::{
+    AMBIENT_PHOTON_FLUX_PER_LUX, RenderError, RenderOptions, RenderedFrame, Renderer,
+};
 pub use scene::{Hit, Obstacle, Pose, Scene, Volume};
 pub use traversability::{Traversability, TraversabilityParams, traversability};
 

@@ -123,7 +123,7 @@ pub enum Obstacle {
 }
 
 /// The solid an obstacle occupies, in a form the ray and distance tests take.
-enum Solid {
+pub(crate) enum Solid {
     Box {
         center: Vector3<f64>,
         half_m: Vector3<f64>,
@@ -131,6 +131,44 @@ enum Solid {
         box_from_world: Rotation3<f64>,
     },
     Cylinder(Cylinder),
+}
+
+impl Solid {
+    /// Signed distance from `point` to the surface, metres (negative inside).
+    pub(crate) fn distance(&self, point: &Vector3<f64>) -> f64 {
+        match self {
+            Self::Box {
+                center,
+                half_m,
+                box_from_world,
+            } => geometry::box_distance(&(box_from_world * (point - center)), half_m),
+            Self::Cylinder(c) => c.distance(point),
+        }
+    }
+
+    /// Distance and outward normal where a ray from an `origin` outside the solid, with a
+    /// unit `direction`, first enters it.
+    pub(crate) fn ray(
+        &self,
+        origin: &Vector3<f64>,
+        direction: &Vector3<f64>,
+    ) -> Option<(f64, Vector3<f64>)> {
+        match self {
+            Self::Box {
+                center,
+                half_m,
+                box_from_world,
+            } => {
+                let (t, n) = geometry::ray_box(
+                    &(box_from_world * (origin - center)),
+                    &(box_from_world * direction),
+                    half_m,
+                )?;
+                Some((t, box_from_world.inverse() * n))
+            }
+            Self::Cylinder(c) => c.ray(origin, direction),
+        }
+    }
 }
 
 impl Obstacle {
@@ -143,7 +181,8 @@ impl Obstacle {
         }
     }
 
-    fn solid(&self) -> Solid {
+    /// The solid the obstacle occupies.
+    pub(crate) fn solid(&self) -> Solid {
         match *self {
             Self::Box {
                 center_m,
@@ -186,14 +225,7 @@ impl Obstacle {
 
     /// Signed distance from `point` to the surface, metres (negative inside).
     pub fn distance(&self, point: &Vector3<f64>) -> f64 {
-        match self.solid() {
-            Solid::Box {
-                center,
-                half_m,
-                box_from_world,
-            } => geometry::box_distance(&(box_from_world * (point - center)), &half_m),
-            Solid::Cylinder(c) => c.distance(point),
-        }
+        self.solid().distance(point)
     }
 
     /// Distance and outward normal where a ray with a unit `direction` first meets the
@@ -204,24 +236,11 @@ impl Obstacle {
         origin: &Vector3<f64>,
         direction: &Vector3<f64>,
     ) -> Option<(f64, Vector3<f64>)> {
-        if self.distance(origin) <= EPS_M {
+        let solid = self.solid();
+        if solid.distance(origin) <= EPS_M {
             return Some((0.0, -direction));
         }
-        match self.solid() {
-            Solid::Box {
-                center,
-                half_m,
-                box_from_world,
-            } => {
-                let (t, n) = geometry::ray_box(
-                    &(box_from_world * (origin - center)),
-                    &(box_from_world * direction),
-                    &half_m,
-                )?;
-                Some((t, box_from_world.inverse() * n))
-            }
-            Solid::Cylinder(c) => c.ray(origin, direction),
-        }
+        solid.ray(origin, direction)
     }
 
     /// Axis-aligned bounds (lower, upper corner), exact for every shape.
