@@ -18,13 +18,13 @@ use asternav_core::image_io::write_gray16_png;
 use asternav_core::onboard::config::{Backend, OnboardConfig};
 use asternav_core::onboard::perception::{FIRST_FRAME_STEP_S, Perception};
 use asternav_core::onboard::pipeline::{Failsafe, load_bank};
-use ndarray::{Array2, ArrayView2};
-use rand::SeedableRng;
 use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
 use asternav_core::sim::inprocess::InProcessPilot;
 use asternav_core::sim::render::{RenderOptions, Renderer};
 use asternav_core::sim::sitl::{SitlOptions, SitlPilot};
 use asternav_core::sim::{PRESET_NAMES, Scene, TraversabilityParams, preset, traversability};
+use ndarray::{Array2, ArrayView2};
+use rand::SeedableRng;
 
 #[derive(Parser)]
 #[command(version, about = "AsterNav closed-loop simulator")]
@@ -237,10 +237,16 @@ fn render_frame(args: &RenderArgs) -> Result<()> {
     renderer.render(&scene, &pose, &mut rng, &mut frame)?;
     let mut perception = Perception::open(&config, &bank)?;
     let (command, failure) = perception.perceive(&frame.image.view(), FIRST_FRAME_STEP_S);
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let image = frame.image.mapv(|v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let image = frame
+        .image
+        .mapv(|v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16);
     write_gray16_png(&args.out.join("image.png"), &image)?;
-    write_gray16_png(&args.out.join("depth_true.png"), &millimetres(frame.depth_m.view()))?;
+    write_gray16_png(
+        &args.out.join("depth_true.png"),
+        &millimetres(frame.depth_m.view()),
+    )?;
     write_gray16_png(
         &args.out.join("depth_estimated.png"),
         &millimetres(perception.depth_m()),

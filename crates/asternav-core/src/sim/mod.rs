@@ -1,5 +1,5 @@
-//! The closed-loop simulator's world (issue 7): scenes, their traversability, and the
-//! paper's preset layouts.
+//! The closed-loop simulator (issue 7): scenes, their traversability and the paper's preset
+//! layouts; the camera; the vehicle; and the flight loop.
 //!
 //! - [`scene`] owns the [`Scene`] type: the flight volume, start pose, goal line, ambient
 //!   light and obstacles (boxes, vertical poles and trunks, ropes) with their materials;
@@ -8,16 +8,16 @@
 //! - [`mod@traversability`] owns the AvoidBench traversability measure of a scene.
 //! - [`presets`] owns the seeded generators of the paper's four scenes (Table I), each
 //!   tuned to its traversability.
-//!
-//! Frame: the world frame has x forward along the course, y left and z up, in metres;
-//! z = 0 is the floor, on which poles and trunks stand.
-//!
+//! - [`render`] owns the physically based renderer: what the coded-aperture camera sees
+//!   of a scene under the dot projector, and the true depth, independent of the training
+//!   generator.
 //! - [`vehicle`] owns the simulated quadrotor: GUIDED velocity tracking, drift and gusts.
-//! - [`render`] owns what the coded-aperture camera sees: projector rays, visible dots
-//!   splatted with the PSF at their own depth, ambient light, noise, and the true depth.
 //! - [`flight`] owns one closed-loop flight and its outcome, driving any [`flight::Pilot`]:
 //!   the runtime's perception in this process (`inprocess`) or the unmodified
 //!   `asternav-onboard` over Zenoh and MAVLink (`sitl`), both with the `onboard` feature.
+//!
+//! Frame: the world frame has x forward along the course, y left and z up, in metres;
+//! z = 0 is the floor, on which poles and trunks stand.
 
 use std::path::PathBuf;
 
@@ -36,6 +36,9 @@ pub mod vehicle;
 
 pub use material::{Material, Texture};
 pub use presets::{PRESET_NAMES, preset};
+pub use render::{
+    AMBIENT_PHOTON_FLUX_PER_LUX, RenderError, RenderOptions, RenderedFrame, Renderer,
+};
 pub use scene::{Hit, Obstacle, Pose, Scene, Volume};
 pub use traversability::{Traversability, TraversabilityParams, traversability};
 pub use vehicle::{Vehicle, VehicleParams};
