@@ -83,7 +83,8 @@ struct FlightArgs {
     /// The AsterNet model (overrides the config).
     #[arg(long)]
     model: Option<PathBuf>,
-    /// The asternav-onboard binary for --sitl (default: beside this one).
+    /// The asternav-onboard binary for --sitl (default: $ASTERNAV_ONBOARD, else beside this
+    /// one).
     #[arg(long)]
     onboard: Option<PathBuf>,
     /// Longest flight, s.
@@ -266,6 +267,9 @@ fn render_frame(args: &RenderArgs) -> Result<()> {
 fn onboard_binary(args: &FlightArgs) -> Result<PathBuf> {
     if let Some(path) = &args.onboard {
         return Ok(path.clone());
+    }
+    if let Some(path) = std::env::var_os("ASTERNAV_ONBOARD") {
+        return Ok(PathBuf::from(path));
     }
     let me = std::env::current_exe().context("locating asternav-sim")?;
     let beside = me.with_file_name("asternav-onboard");
