@@ -19,7 +19,7 @@ ONBOARD_RELEASE := $(TARGET_DIR)/release/asternav-onboard
 ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
 
 .PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly dataset bench \
-	bench-onboard model fig8 test test-rust test-python lint
+	bench-onboard model fig8 fuzz test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -93,10 +93,24 @@ fig8: install ## the paper's Fig. 8: AsterNet-lite, template matching and the Do
 		$(FIG8)/dog.json \
 		--markdown $(FIG8)/fig8.md --plot $(FIG8)/fig8.png
 
+# cargo-fuzz targets (fuzz/fuzz_targets/), each run for FUZZ_SECONDS in turn. New inputs
+# go to out/fuzz/corpus; crashes to fuzz/artifacts (docs/hardening.md).
+FUZZ_SECONDS ?= 600
+FUZZ_TARGETS := onboard_config bank_manifest frame_decoders mavlink_stream telemetry_decoder
+
+fuzz: ## run every fuzz target for FUZZ_SECONDS (default 600) s; needs nightly Rust and cargo-fuzz
+	@for target in $(FUZZ_TARGETS); do \
+		mkdir -p $(OUT)/fuzz/corpus/$$target; \
+		cargo +nightly fuzz run --debug-assertions --target-dir $(TARGET_DIR)/fuzz $$target \
+			$(OUT)/fuzz/corpus/$$target fuzz/corpus/$$target -- \
+			-max_total_time=$(FUZZ_SECONDS) -rss_limit_mb=2048 -print_final_stats=1 || exit 1; \
+	done
+
 test: install lint test-rust test-python ## install, then run every check and test
 
 lint: ## formatting and lints, Rust and Python
 	cargo fmt --all -- --check
+	cargo fmt --manifest-path fuzz/Cargo.toml -- --check
 	cargo clippy --workspace --all-targets --locked --features asternav-core/onboard,asternav-core/v4l2 -- -D warnings
 	$(BIN)/ruff check py
 	$(BIN)/ruff format --check py

@@ -7,8 +7,9 @@
 //! decoded samples, so it does not depend on how the PNGs were compressed. A folder is
 //! written beside its destination and renamed into place, so a reader never sees half of it.
 
-use std::collections::BTreeSet;
-use std::fs;
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs::{self, File};
+use std::io::{self, BufRead, BufReader, Cursor, Seek};
 use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3, ArrayView2, Axis, s};
@@ -17,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result, require_positive};
-use crate::image_io::{read_gray_png, write_gray16_png};
+use crate::image_io::{decode_gray_png, write_gray16_png};
 use crate::optics::{Aperture, Camera, Projector, PsfModel, fine_psf};
 
 /// File name of the manifest inside a bank folder.
@@ -297,9 +298,21 @@ impl PsfBank {
     /// Reads and validates a bank folder: the manifest, every listed PNG (present, 16-bit
     /// grayscale, decodable, all one size), no unlisted PNG, and the hash when recorded.
     pub fn load(dir: &Path) -> Result<Self> {
+        Self::load_from(&DiskFolder(dir))
+    }
+
+    /// Reads and validates a bank held in memory, exactly as [`PsfBank::load`] reads a
+    /// folder of these files: `files` maps file names to contents, the manifest
+    /// ([`MANIFEST_FILE`]) included. `dir` only names the bank in errors.
+    pub fn from_files(dir: &Path, files: &BTreeMap<String, Vec<u8>>) -> Result<Self> {
+        Self::load_from(&MemoryFolder { dir, files })
+    }
+
+    fn load_from(folder: &impl BankFolder) -> Result<Self> {
+        let dir = folder.dir();
         let manifest_path = dir.join(MANIFEST_FILE);
-        let text = fs::read_to_string(&manifest_path).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
+        let text = folder.read_manifest().map_err(|e| {
+            if e.kind() == io::ErrorKind::NotFound {
                 Error::bank(
                     &manifest_path,
                     "missing manifest (a bank folder needs bank.json)",
@@ -323,7 +336,7 @@ impl PsfBank {
             .map_err(|reason| Error::bank(&manifest_path, reason))?;
         validate_encoding(manifest.encoding)
             .map_err(|reason| Error::bank(&manifest_path, reason))?;
-        check_file_list(dir, &manifest)?;
+        check_file_list(folder, &manifest)?;
 
         let mut size: Option<(usize, usize, PathBuf)> = manifest
             .height_px
@@ -332,13 +345,20 @@ impl PsfBank {
         let mut planes = Vec::with_capacity(manifest.files.len());
         for file in &manifest.files {
             let path = dir.join(file);
-            let image = read_gray_png(&path).map_err(|e| match e {
-                Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
-                    Error::bank(&path, "listed in the manifest but missing")
-                }
-                Error::Image { reason, .. } => Error::bank(&path, reason),
-                other => other,
-            })?;
+            let image = folder
+                .open(file)
+                .map_err(|e| {
+                    if e.kind() == io::ErrorKind::NotFound {
+                        Error::bank(&path, "listed in the manifest but missing")
+                    } else {
+                        Error::io(&path, e)
+                    }
+                })
+                .and_then(|source| decode_gray_png(source, &path))
+                .map_err(|e| match e {
+                    Error::Image { reason, .. } => Error::bank(&path, reason),
+                    other => other,
+                })?;
             if image.bit_depth != 16 {
                 return Err(Error::bank(
                     &path,
@@ -476,8 +496,77 @@ fn validate_encoding(encoding: PngEncoding) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// The files of a bank folder, wherever they are, so that [`PsfBank::load`] and
+/// [`PsfBank::from_files`] run the same checks.
+trait BankFolder {
+    /// The folder, for error messages.
+    fn dir(&self) -> &Path;
+    /// The manifest's text; `NotFound` when there is none.
+    fn read_manifest(&self) -> io::Result<String>;
+    /// The names of every file in the folder.
+    fn file_names(&self) -> io::Result<Vec<String>>;
+    /// One file's contents; `NotFound` when there is no such file.
+    fn open(&self, name: &str) -> io::Result<impl BufRead + Seek>;
+}
+
+struct DiskFolder<'a>(&'a Path);
+
+impl BankFolder for DiskFolder<'_> {
+    fn dir(&self) -> &Path {
+        self.0
+    }
+
+    fn read_manifest(&self) -> io::Result<String> {
+        fs::read_to_string(self.0.join(MANIFEST_FILE))
+    }
+
+    fn file_names(&self) -> io::Result<Vec<String>> {
+        fs::read_dir(self.0)?
+            .map(|entry| entry.map(|e| e.file_name().to_string_lossy().into_owned()))
+            .collect()
+    }
+
+    fn open(&self, name: &str) -> io::Result<impl BufRead + Seek> {
+        File::open(self.0.join(name)).map(BufReader::new)
+    }
+}
+
+struct MemoryFolder<'a> {
+    dir: &'a Path,
+    files: &'a BTreeMap<String, Vec<u8>>,
+}
+
+impl BankFolder for MemoryFolder<'_> {
+    fn dir(&self) -> &Path {
+        self.dir
+    }
+
+    fn read_manifest(&self) -> io::Result<String> {
+        let bytes = self.file(MANIFEST_FILE)?;
+        String::from_utf8(bytes.to_vec()).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e))
+    }
+
+    fn file_names(&self) -> io::Result<Vec<String>> {
+        Ok(self.files.keys().cloned().collect())
+    }
+
+    fn open(&self, name: &str) -> io::Result<impl BufRead + Seek> {
+        self.file(name).map(Cursor::new)
+    }
+}
+
+impl MemoryFolder<'_> {
+    fn file(&self, name: &str) -> io::Result<&[u8]> {
+        self.files
+            .get(name)
+            .map(Vec::as_slice)
+            .ok_or_else(|| io::ErrorKind::NotFound.into())
+    }
+}
+
 /// The manifest's files must be plain, distinct names, and the folder may hold no other PNG.
-fn check_file_list(dir: &Path, manifest: &BankManifest) -> Result<()> {
+fn check_file_list(folder: &impl BankFolder, manifest: &BankManifest) -> Result<()> {
+    let dir = folder.dir();
     let manifest_path = dir.join(MANIFEST_FILE);
     if manifest.files.len() != manifest.depths_m.len() {
         return Err(Error::bank(
@@ -507,18 +596,17 @@ fn check_file_list(dir: &Path, manifest: &BankManifest) -> Result<()> {
             ));
         }
     }
-    let entries = fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-    let mut extra = Vec::new();
-    for entry in entries {
-        let entry = entry.map_err(|e| Error::io(dir, e))?;
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let is_png = Path::new(&name)
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("png"));
-        if is_png && !listed.contains(name.as_str()) {
-            extra.push(name);
-        }
-    }
+    let mut extra: Vec<String> = folder
+        .file_names()
+        .map_err(|e| Error::io(dir, e))?
+        .into_iter()
+        .filter(|name| {
+            let is_png = Path::new(name)
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+            is_png && !listed.contains(name.as_str())
+        })
+        .collect();
     extra.sort();
     if let Some(first) = extra.first() {
         return Err(Error::bank(

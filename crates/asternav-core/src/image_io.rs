@@ -1,7 +1,7 @@
 //! Grayscale PNG reading and writing, with errors that name the file.
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter};
+use std::io::{BufRead, BufReader, BufWriter, Seek};
 use std::path::Path;
 
 use ndarray::Array2;
@@ -26,10 +26,20 @@ fn image_error(path: &Path, reason: impl Into<String>) -> Error {
     }
 }
 
+/// The most pixels a PNG may declare: 2^25 (e.g. 8192 × 4096), far above any camera
+/// frame or bank plane here. The header alone sets the size of the buffer the pixels are
+/// decoded into, so without a cap a few bytes of header could ask for gigabytes.
+pub const MAX_PNG_PIXELS: u64 = 1 << 25;
+
 /// Reads an 8- or 16-bit grayscale PNG.
 pub fn read_gray_png(path: &Path) -> Result<GrayImage> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let decoder = png::Decoder::new(BufReader::new(file));
+    decode_gray_png(BufReader::new(file), path)
+}
+
+/// Decodes an 8- or 16-bit grayscale PNG from `source`; `path` names it in errors.
+pub fn decode_gray_png(source: impl BufRead + Seek, path: &Path) -> Result<GrayImage> {
+    let decoder = png::Decoder::new(source);
     let mut reader = decoder
         .read_info()
         .map_err(|e| image_error(path, format!("not a readable PNG ({e})")))?;
@@ -54,6 +64,16 @@ pub fn read_gray_png(path: &Path) -> Result<GrayImage> {
             ));
         }
     };
+    let pixels = u64::from(info.width) * u64::from(info.height);
+    if pixels > MAX_PNG_PIXELS {
+        return Err(image_error(
+            path,
+            format!(
+                "{}x{} px is more than the {MAX_PNG_PIXELS} pixels a frame may have",
+                info.width, info.height
+            ),
+        ));
+    }
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| image_error(path, "image too large to decode"))?;

@@ -13,13 +13,16 @@
 //!   with its confidence or uncertainty that the perception paths produce.
 //! - [`frame_format`] owns raw camera frame decoding (V4L2 mono and Bayer formats, packed
 //!   and unpacked) into linear intensity.
+//! - [`wire`] owns the binary layouts on Zenoh (`ANDP` depth telemetry, `ANFR` camera
+//!   frames): the runtime encodes with it and `asternav telemetry` decodes with it.
 //! - [`planner`] owns the potential-field planner (paper §IV) that turns depth or a
 //!   foreground mask into a body-frame velocity command.
 //! - [`sim`] owns the closed-loop simulator's world: scenes (volume, obstacles,
 //!   materials) with ray and collision queries, their AvoidBench traversability, and the
 //!   paper's seeded preset layouts.
 //! - [`onboard`] (the `onboard` feature) owns the runtime that flies: camera → ONNX
-//!   inference → planner → MAVLink, with Zenoh telemetry.
+//!   inference → planner → MAVLink, with Zenoh telemetry. The `onboard-parsers` feature
+//!   builds only its config loader and MAVLink link, for the fuzz targets.
 //!
 //! Python reaches this crate only through the thin `asternav-py` bindings.
 
@@ -29,11 +32,12 @@ pub mod depth;
 pub mod error;
 pub mod frame_format;
 pub mod image_io;
-#[cfg(feature = "onboard")]
+#[cfg(feature = "onboard-parsers")]
 pub mod onboard;
 pub mod optics;
 pub mod planner;
 pub mod sim;
 pub mod synth;
+pub mod wire;
 
 pub use error::{Error, Result};

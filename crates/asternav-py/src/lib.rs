@@ -9,6 +9,7 @@
 
 mod classic;
 mod synth;
+mod wire;
 
 use std::path::PathBuf;
 
@@ -249,5 +250,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(save_bank, m)?)?;
     classic::register(m)?;
     synth::register(m)?;
+    wire::register(m)?;
     Ok(())
 }

@@ -2,8 +2,10 @@
 
 This module owns the Python side of the contract in ``docs/telemetry.md``: the binary depth
 frame (:func:`decode_depth`, :func:`encode_depth`), the JSON messages (:func:`decode_json`),
-and :func:`subscribe`, which backs ``asternav telemetry``. Decoding needs only NumPy;
-``eclipse-zenoh`` (the ``onboard`` extra) is imported when a session is opened.
+and :func:`subscribe`, which backs ``asternav telemetry``. The depth frame is decoded by the
+runtime's own decoder in ``asternav._core`` (``asternav_core::wire``, the code the fuzzer
+covers), so reader and runtime cannot disagree; the encoder here stays an independent
+reference. ``eclipse-zenoh`` (the ``onboard`` extra) is imported when a session is opened.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any, TextIO
 import numpy as np
 import numpy.typing as npt
 
+from asternav import _core
 from asternav.optics import AsterNavError
 
 __all__ = [
@@ -89,43 +92,19 @@ class DepthFrame:
 
 def decode_depth(payload: bytes) -> DepthFrame:
     """Decodes a ``<prefix>/depth`` payload; :class:`TelemetryError` says what is wrong."""
-    data = bytes(payload)
-    if len(data) < DEPTH_HEADER_LEN:
-        raise TelemetryError(
-            f"depth: payload is {len(data)} bytes, shorter than the {DEPTH_HEADER_LEN}-byte header"
+    try:
+        depth_mm, sigma_mm, sequence, capture_ns, downsample, failsafe = _core.decode_depth(
+            bytes(payload)
         )
-    magic, version, header_len, width, height, downsample, flags, sequence, capture_ns = (
-        _HEADER.unpack_from(data)
-    )
-    if magic != DEPTH_MAGIC:
-        raise TelemetryError(f"depth: bad magic {magic!r}, expected {DEPTH_MAGIC!r}")
-    if version != DEPTH_VERSION:
-        raise TelemetryError(
-            f"depth: unsupported version {version} (this reader knows {DEPTH_VERSION})"
-        )
-    if header_len != DEPTH_HEADER_LEN:
-        raise TelemetryError(f"depth: header_len is {header_len}, expected {DEPTH_HEADER_LEN}")
-    if width == 0 or height == 0:
-        raise TelemetryError(f"depth: empty frame ({width}x{height})")
-    if downsample == 0:
-        raise TelemetryError("depth: downsample is 0, must be >= 1")
-    if flags & ~_FLAG_FAILSAFE:
-        raise TelemetryError(f"depth: unknown flag bits 0x{flags & ~_FLAG_FAILSAFE:04x} set")
-    pixels = width * height
-    expected = DEPTH_HEADER_LEN + 4 * pixels
-    if len(data) != expected:
-        raise TelemetryError(
-            f"depth: payload is {len(data)} bytes; a {width}x{height} frame needs {expected}"
-        )
-    body = np.frombuffer(data, dtype="<u2", offset=DEPTH_HEADER_LEN).reshape(2, height, width)
-    depth_m, sigma_m = body.astype(np.float32) / np.float32(1000.0)
+    except _core.WireError as err:
+        raise TelemetryError(f"depth: {err}") from err
     return DepthFrame(
-        depth_m=depth_m,
-        sigma_m=sigma_m,
+        depth_m=depth_mm.astype(np.float32) / np.float32(1000.0),
+        sigma_m=sigma_mm.astype(np.float32) / np.float32(1000.0),
         sequence=sequence,
         capture_time_unix_ns=capture_ns,
         downsample=downsample,
-        failsafe=bool(flags & _FLAG_FAILSAFE),
+        failsafe=failsafe,
     )
 
 

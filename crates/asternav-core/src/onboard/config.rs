@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
+// Zenoh's own rules (what `zenoh::key_expr::KeyExpr::try_from` applies), without Zenoh.
+use zenoh_keyexpr::keyexpr;
 
 use super::mavlink_link::MavlinkConfig;
 use crate::planner::PlannerConfig;
@@ -451,7 +453,7 @@ impl OnboardConfig {
             ));
         }
         if let CameraSource::Zenoh(key) = &camera.source {
-            zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| {
+            <&keyexpr>::try_from(key.as_str()).map_err(|e| {
                 ConfigError::invalid(
                     "camera.source",
                     format!("bad Zenoh key expression {key:?}: {e}"),
@@ -500,7 +502,7 @@ impl OnboardConfig {
         if prefix.is_empty()
             || prefix.ends_with('/')
             || prefix.contains(['*', '$', '?', '#'])
-            || zenoh::key_expr::KeyExpr::try_from(prefix).is_err()
+            || <&keyexpr>::try_from(prefix).is_err()
         {
             return Err(ConfigError::invalid(
                 "telemetry.prefix",

@@ -2,7 +2,8 @@
 //!
 //! This module owns the connection (`udpout:`, `udpin:` or `serial:` URL), the two background
 //! threads that keep it alive (a receiver that tracks the autopilot's HEARTBEAT, and our own
-//! 1 Hz HEARTBEAT), the autopilot state they observe ([`AutopilotStatus`]), and the encoding of
+//! 1 Hz HEARTBEAT), the autopilot state they observe ([`AutopilotStatus`], kept by
+//! [`LinkTracker`], the receive step as a pure function of each read), and the encoding of
 //! what the onboard loop sends: body-frame velocity setpoints (`SET_POSITION_TARGET_LOCAL_NED`)
 //! and obstacle sectors for ArduPilot's Simple Avoidance (`OBSTACLE_DISTANCE`, built from a
 //! depth map by [`obstacle_sectors`]).
@@ -13,7 +14,6 @@
 
 use crate::planner::VelocityCommand;
 use std::io;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -335,15 +335,157 @@ impl AutopilotStatus {
     }
 }
 
-/// The latest autopilot HEARTBEAT and whose it is.
-#[derive(Debug, Clone, Copy)]
-struct Observed {
+/// The receive side of the link as plain state: the autopilot it tracks (from the latest
+/// accepted HEARTBEAT) and the error counters. The receiver thread hands it every read
+/// through [`LinkTracker::handle_read`]; nothing here touches a socket or a clock, so the
+/// fuzz target `mavlink_stream` drives exactly this code with bytes of its own.
+#[derive(Debug, Clone)]
+pub struct LinkTracker {
     last_heartbeat: Option<Instant>,
     armed: bool,
     custom_mode: u32,
     /// 0 = not known yet; filled from the first accepted HEARTBEAT, then only it is tracked.
     system_id: u8,
     component_id: u8,
+    parse_errors: u64,
+    io_errors: u64,
+}
+
+/// What the receiver does after [`LinkTracker::handle_read`].
+#[derive(Debug)]
+pub enum ReadOutcome {
+    /// A frame decoded, whichever message it carried: the link works.
+    Message,
+    /// Nothing arrived within the read timeout.
+    Idle,
+    /// A malformed frame or an empty datagram, skipped and counted.
+    Skipped,
+    /// The read failed (counted): the receiver logs it and pauses before reading again.
+    Failed(io::Error),
+}
+
+impl LinkTracker {
+    /// Tracks the autopilot `target_system`/`target_component` (0: the first autopilot
+    /// heard), with nothing heard yet.
+    pub fn new(target_system: u8, target_component: u8) -> Self {
+        Self {
+            last_heartbeat: None,
+            armed: false,
+            custom_mode: 0,
+            system_id: target_system,
+            component_id: target_component,
+            parse_errors: 0,
+            io_errors: 0,
+        }
+    }
+
+    /// Takes one read of the connection (`recv` on UDP, `try_recv` on serial), received at
+    /// `now`: an autopilot HEARTBEAT updates the tracked state, other messages are ignored,
+    /// malformed frames and errors are counted.
+    pub fn handle_read(
+        &mut self,
+        read: Result<(MavHeader, apm::MavMessage), MessageReadError>,
+        mode: ReadMode,
+        now: Instant,
+    ) -> ReadOutcome {
+        match read {
+            Ok((header, message)) => {
+                if let apm::MavMessage::HEARTBEAT(heartbeat) = message {
+                    self.observe_heartbeat(header, &heartbeat, now);
+                }
+                ReadOutcome::Message
+            }
+            Err(MessageReadError::Parse(error)) => {
+                self.parse_errors += 1;
+                tracing::debug!("skipped a malformed MAVLink frame: {error}");
+                ReadOutcome::Skipped
+            }
+            // The read timeout: nothing arrived; a chance to notice `stop`.
+            Err(MessageReadError::Io(error))
+                if matches!(
+                    error.kind(),
+                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                ) =>
+            {
+                ReadOutcome::Idle
+            }
+            // An empty datagram reads as end of stream; on UDP it is just a malformed packet.
+            Err(MessageReadError::Io(error))
+                if mode == ReadMode::Udp && error.kind() == io::ErrorKind::UnexpectedEof =>
+            {
+                self.parse_errors += 1;
+                ReadOutcome::Skipped
+            }
+            Err(MessageReadError::Io(error)) => {
+                self.io_errors += 1;
+                ReadOutcome::Failed(error)
+            }
+        }
+    }
+
+    /// Counts a failed send of our own HEARTBEAT.
+    pub fn count_io_error(&mut self) {
+        self.io_errors += 1;
+    }
+
+    /// What is known at `now`: the link is alive while the last HEARTBEAT is at most
+    /// `heartbeat_timeout_s` old.
+    pub fn status(&self, now: Instant, heartbeat_timeout_s: f32) -> AutopilotStatus {
+        let age_s = self
+            .last_heartbeat
+            .map(|time| now.saturating_duration_since(time).as_secs_f32());
+        let link = match age_s {
+            None => LinkState::NeverSeen,
+            Some(age_s) if age_s <= heartbeat_timeout_s => LinkState::Alive,
+            Some(_) => LinkState::Lost,
+        };
+        AutopilotStatus {
+            link,
+            armed: self.armed,
+            mode: CopterMode::from_custom_mode(self.custom_mode),
+            last_heartbeat_age_s: age_s,
+            system_id: self.system_id,
+            component_id: self.component_id,
+            parse_errors: self.parse_errors,
+            io_errors: self.io_errors,
+        }
+    }
+
+    /// Records an autopilot HEARTBEAT; other senders (GCS, companions, gimbals) are ignored.
+    fn observe_heartbeat(
+        &mut self,
+        header: MavHeader,
+        heartbeat: &apm::HEARTBEAT_DATA,
+        now: Instant,
+    ) {
+        let from_autopilot = !matches!(
+            heartbeat.mavtype,
+            apm::MavType::MAV_TYPE_GCS | apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER
+        ) && heartbeat.autopilot != apm::MavAutopilot::MAV_AUTOPILOT_INVALID;
+        if !from_autopilot {
+            return;
+        }
+        // MAVLink 2's 32-bit system ids cannot be ArduPilot's (1-255); such a sender is not ours.
+        let Ok(system_id) = u8::try_from(header.system_id) else {
+            return;
+        };
+        // 0 is the broadcast id, never a sender's: tracking it would address every setpoint
+        // to all systems and components.
+        if system_id == 0 || header.component_id == 0 {
+            return;
+        }
+        let matches = |want: u8, got: u8| want == 0 || want == got;
+        if !matches(self.system_id, system_id) || !matches(self.component_id, header.component_id) {
+            return;
+        }
+        self.last_heartbeat = Some(now);
+        self.armed = heartbeat
+            .base_mode
+            .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+        self.custom_mode = heartbeat.custom_mode;
+        self.system_id = system_id;
+        self.component_id = header.component_id;
+    }
 }
 
 /// A stop flag that sleeping threads wake up for.
@@ -376,9 +518,7 @@ impl StopSignal {
 
 /// State shared by the caller and the background threads.
 struct Shared {
-    observed: Mutex<Observed>,
-    parse_errors: AtomicU64,
-    io_errors: AtomicU64,
+    tracker: Mutex<LinkTracker>,
     stop: StopSignal,
 }
 
@@ -387,42 +527,9 @@ fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
-impl Shared {
-    /// Records an autopilot HEARTBEAT; other senders (GCS, companions, gimbals) are ignored.
-    fn observe_heartbeat(&self, header: MavHeader, heartbeat: &apm::HEARTBEAT_DATA) {
-        let from_autopilot = !matches!(
-            heartbeat.mavtype,
-            apm::MavType::MAV_TYPE_GCS | apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER
-        ) && heartbeat.autopilot != apm::MavAutopilot::MAV_AUTOPILOT_INVALID;
-        if !from_autopilot {
-            return;
-        }
-        // MAVLink 2's 32-bit system ids cannot be ArduPilot's (1-255); such a sender is not ours.
-        let Ok(system_id) = u8::try_from(header.system_id) else {
-            return;
-        };
-        let mut observed = lock(&self.observed);
-        let matches = |want: u8, got: u8| want == 0 || want == got;
-        if !matches(observed.system_id, system_id)
-            || !matches(observed.component_id, header.component_id)
-        {
-            return;
-        }
-        *observed = Observed {
-            last_heartbeat: Some(Instant::now()),
-            armed: heartbeat
-                .base_mode
-                .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
-            custom_mode: heartbeat.custom_mode,
-            system_id,
-            component_id: header.component_id,
-        };
-    }
-}
-
-/// How the receiver thread waits for bytes.
+/// How the receiver thread waits for bytes, which decides what an end of stream means.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum ReadMode {
+pub enum ReadMode {
     /// UDP: `recv` returns a timeout error after the socket's read timeout.
     Udp,
     /// Serial: mavlink's `recv` retries timeouts forever, so poll with `try_recv`, whose single
@@ -487,15 +594,10 @@ impl MavlinkLink {
         connection.set_allow_recv_any_version(true);
         let connection = Arc::new(connection);
         let shared = Arc::new(Shared {
-            observed: Mutex::new(Observed {
-                last_heartbeat: None,
-                armed: false,
-                custom_mode: 0,
-                system_id: config.target_system,
-                component_id: config.target_component,
-            }),
-            parse_errors: AtomicU64::new(0),
-            io_errors: AtomicU64::new(0),
+            tracker: Mutex::new(LinkTracker::new(
+                config.target_system,
+                config.target_component,
+            )),
             stop: StopSignal::default(),
         });
         let header = MavHeader {
@@ -537,25 +639,7 @@ impl MavlinkLink {
 
     /// What the link knows about the autopilot now. Cheap: one short, uncontended lock.
     pub fn status(&self) -> AutopilotStatus {
-        let observed = *lock(&self.shared.observed);
-        let age_s = observed
-            .last_heartbeat
-            .map(|time| time.elapsed().as_secs_f32());
-        let link = match age_s {
-            None => LinkState::NeverSeen,
-            Some(age_s) if age_s <= self.heartbeat_timeout_s => LinkState::Alive,
-            Some(_) => LinkState::Lost,
-        };
-        AutopilotStatus {
-            link,
-            armed: observed.armed,
-            mode: CopterMode::from_custom_mode(observed.custom_mode),
-            last_heartbeat_age_s: age_s,
-            system_id: observed.system_id,
-            component_id: observed.component_id,
-            parse_errors: self.shared.parse_errors.load(Ordering::Relaxed),
-            io_errors: self.shared.io_errors.load(Ordering::Relaxed),
-        }
+        lock(&self.shared.tracker).status(Instant::now(), self.heartbeat_timeout_s)
     }
 
     /// Sends `SET_POSITION_TARGET_LOCAL_NED` in `MAV_FRAME_BODY_OFFSET_NED` with type mask
@@ -754,7 +838,7 @@ fn heartbeat_loop(connection: &Connection, shared: &Shared, header: MavHeader) {
     loop {
         // No caller to return to: count and log, and try again next period.
         if let Err(error) = send_message(connection, header, &heartbeat) {
-            shared.io_errors.fetch_add(1, Ordering::Relaxed);
+            lock(&shared.tracker).count_io_error();
             tracing::warn!("{error}");
         }
         if shared.stop.sleep(HEARTBEAT_PERIOD) {
@@ -772,31 +856,11 @@ fn receive_loop(connection: &Connection, shared: &Shared, mode: ReadMode) {
             ReadMode::Udp => connection.recv(),
             ReadMode::Serial => connection.try_recv(),
         };
-        match received {
-            Ok((header, message)) => {
-                backoff = BACKOFF_INITIAL;
-                if let apm::MavMessage::HEARTBEAT(heartbeat) = message {
-                    shared.observe_heartbeat(header, &heartbeat);
-                }
-            }
-            Err(MessageReadError::Parse(error)) => {
-                shared.parse_errors.fetch_add(1, Ordering::Relaxed);
-                tracing::debug!("skipped a malformed MAVLink frame: {error}");
-            }
-            // The read timeout: nothing arrived; a chance to notice `stop`.
-            Err(MessageReadError::Io(error))
-                if matches!(
-                    error.kind(),
-                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                ) => {}
-            // An empty datagram reads as end of stream; on UDP it is just a malformed packet.
-            Err(MessageReadError::Io(error))
-                if mode == ReadMode::Udp && error.kind() == io::ErrorKind::UnexpectedEof =>
-            {
-                shared.parse_errors.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(MessageReadError::Io(error)) => {
-                shared.io_errors.fetch_add(1, Ordering::Relaxed);
+        let outcome = lock(&shared.tracker).handle_read(received, mode, Instant::now());
+        match outcome {
+            ReadOutcome::Message => backoff = BACKOFF_INITIAL,
+            ReadOutcome::Idle | ReadOutcome::Skipped => {}
+            ReadOutcome::Failed(error) => {
                 tracing::warn!("MAVLink receive failed: {error}; retrying in {backoff:?}");
                 if shared.stop.sleep(backoff) {
                     return;
@@ -870,4 +934,111 @@ pub fn obstacle_sectors(
         increment_deg,
         -hfov_rad.to_degrees() / 2.0 + increment_deg / 2.0,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn heartbeat(mavtype: apm::MavType, custom_mode: u32, armed: bool) -> apm::MavMessage {
+        let mut base_mode = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+        if armed {
+            base_mode |= apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            custom_mode,
+            mavtype,
+            autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base_mode,
+            system_status: apm::MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    }
+
+    fn from(system_id: u32, component_id: u8, message: apm::MavMessage) -> ReadResult {
+        let header = MavHeader {
+            system_id,
+            component_id,
+            sequence: 0,
+        };
+        Ok((header, message))
+    }
+
+    type ReadResult = Result<(MavHeader, apm::MavMessage), MessageReadError>;
+
+    const QUAD: apm::MavType = apm::MavType::MAV_TYPE_QUADROTOR;
+
+    #[test]
+    fn an_autopilot_heartbeat_is_tracked_until_it_is_too_old() {
+        let mut tracker = LinkTracker::new(0, 0);
+        let start = Instant::now();
+        assert_eq!(tracker.status(start, 3.0).link, LinkState::NeverSeen);
+        let outcome =
+            tracker.handle_read(from(1, 1, heartbeat(QUAD, 4, true)), ReadMode::Udp, start);
+        assert!(matches!(outcome, ReadOutcome::Message));
+        let status = tracker.status(start + Duration::from_secs(2), 3.0);
+        assert_eq!(status.link, LinkState::Alive);
+        assert!(status.accepts_setpoints(), "{status:?}");
+        assert_eq!((status.system_id, status.component_id), (1, 1));
+        assert_eq!(status.last_heartbeat_age_s, Some(2.0));
+        let status = tracker.status(start + Duration::from_millis(3001), 3.0);
+        assert_eq!(status.link, LinkState::Lost);
+        assert!(!status.accepts_setpoints());
+    }
+
+    #[test]
+    fn heartbeats_from_ground_stations_other_systems_and_broadcast_ids_are_ignored() {
+        let now = Instant::now();
+        let mut tracker = LinkTracker::new(0, 0);
+        let gcs = heartbeat(apm::MavType::MAV_TYPE_GCS, 0, false);
+        for read in [
+            from(255, 190, gcs),
+            // The fuzz target's first find: id 0 is the broadcast id, never a sender's.
+            from(0, 1, heartbeat(QUAD, 4, true)),
+            from(1, 0, heartbeat(QUAD, 4, true)),
+            from(300, 1, heartbeat(QUAD, 4, true)),
+        ] {
+            tracker.handle_read(read, ReadMode::Udp, now);
+            assert_eq!(tracker.status(now, 3.0).link, LinkState::NeverSeen);
+        }
+        tracker.handle_read(from(7, 1, heartbeat(QUAD, 5, false)), ReadMode::Udp, now);
+        // Once one autopilot is tracked, another's heartbeat changes nothing.
+        tracker.handle_read(from(8, 1, heartbeat(QUAD, 4, true)), ReadMode::Udp, now);
+        let status = tracker.status(now, 3.0);
+        assert_eq!(
+            (status.system_id, status.mode, status.armed),
+            (7, CopterMode::Loiter, false)
+        );
+    }
+
+    #[test]
+    fn malformed_frames_empty_datagrams_and_failures_are_counted_apart() {
+        let now = Instant::now();
+        let mut tracker = LinkTracker::new(1, 1);
+        let eof = || Err(MessageReadError::Io(io::ErrorKind::UnexpectedEof.into()));
+        let parse = Err(MessageReadError::Parse(
+            mavlink::error::ParserError::UnknownMessage { id: 9999 },
+        ));
+        assert!(matches!(
+            tracker.handle_read(parse, ReadMode::Serial, now),
+            ReadOutcome::Skipped
+        ));
+        assert!(matches!(
+            tracker.handle_read(eof(), ReadMode::Udp, now),
+            ReadOutcome::Skipped
+        ));
+        assert!(matches!(
+            tracker.handle_read(eof(), ReadMode::Serial, now),
+            ReadOutcome::Failed(_)
+        ));
+        let timeout = Err(MessageReadError::Io(io::ErrorKind::TimedOut.into()));
+        assert!(matches!(
+            tracker.handle_read(timeout, ReadMode::Udp, now),
+            ReadOutcome::Idle
+        ));
+        tracker.count_io_error();
+        let status = tracker.status(now, 3.0);
+        assert_eq!((status.parse_errors, status.io_errors), (2, 2));
+        assert_eq!(status.link, LinkState::NeverSeen);
+    }
 }

@@ -7,17 +7,26 @@
 //!   control tick and the perception fail-safe.
 //! - [`mavlink_link`] owns the flight-controller link: heartbeats, autopilot state,
 //!   velocity setpoints and OBSTACLE_DISTANCE.
-//! - [`telemetry`] owns the Zenoh session and the publisher thread; [`wire`] the binary
-//!   layouts on Zenoh; [`stats`] the latency windows and the stats report.
+//! - [`telemetry`] owns the Zenoh session and the publisher thread; [`stats`] the latency
+//!   windows and the stats report.
 //!
-//! The planner itself is [`crate::planner`], outside the feature, so that the simulator and
-//! the Python side run the same code.
+//! The planner itself is [`crate::planner`] and the binary layouts on Zenoh are
+//! [`crate::wire`], outside the feature, so that the simulator and the Python side run the
+//! same code.
+//!
+//! The `onboard-parsers` feature builds only [`config`] and [`mavlink_link`], the modules
+//! that parse untrusted input, without Zenoh, ONNX Runtime or the cameras: the fuzz targets
+//! (`fuzz/`) need nothing else.
 
+#[cfg(feature = "onboard")]
 pub mod camera;
 pub mod config;
+#[cfg(feature = "onboard")]
 pub mod inference;
 pub mod mavlink_link;
+#[cfg(feature = "onboard")]
 pub mod pipeline;
+#[cfg(feature = "onboard")]
 pub mod stats;
+#[cfg(feature = "onboard")]
 pub mod telemetry;
-pub mod wire;

@@ -21,8 +21,8 @@ use super::camera::{CameraState, Stamp};
 use super::config::TelemetryConfig;
 use super::mavlink_link::AutopilotStatus;
 use super::stats::StatsReport;
-use super::wire::{DEPTH_FLAG_FAILSAFE, DepthMeta, encode_depth};
 use crate::depth::DepthMap;
+use crate::wire::{DEPTH_FLAG_FAILSAFE, DepthMeta, encode_depth};
 
 const SESSION_OPEN_LIMIT: Duration = Duration::from_secs(10);
 

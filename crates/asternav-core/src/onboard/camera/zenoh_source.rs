@@ -1,4 +1,4 @@
-//! The Zenoh camera: `ANFR` frames (see [`crate::onboard::wire`]) from a simulator or a
+//! The Zenoh camera: `ANFR` frames (see [`crate::wire`]) from a simulator or a
 //! remote camera. The subscriber keeps only the newest sample, so a slow loop skips stale
 //! frames instead of queueing them.
 
@@ -12,7 +12,7 @@ use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 
 use super::{CameraError, Capture, FrameSource};
-use crate::onboard::wire::decode_frame_into;
+use crate::wire::decode_frame_into;
 
 /// Subscribes to `key` on a shared session.
 pub struct ZenohCamera {

@@ -1,4 +1,4 @@
-//! The two binary layouts the runtime speaks on Zenoh (both documented in
+//! The two binary layouts the onboard runtime speaks on Zenoh (both documented in
 //! `docs/telemetry.md`, little-endian, 32-byte header):
 //!
 //! - `ANDP`, the downsampled depth and uncertainty it publishes on `<prefix>/depth`;
@@ -6,7 +6,9 @@
 //!   (`--camera zenoh:KEY`).
 //!
 //! Encoders write into caller-owned buffers so that the loop allocates nothing per frame;
-//! decoders check every length and field and say what is wrong.
+//! decoders check every length and field and say what is wrong. [`decode_depth`] is also
+//! the decoder of `asternav telemetry` (through `asternav._core`), so the module needs no
+//! cargo feature.
 
 use ndarray::{ArrayView2, ArrayViewMut2};
 
@@ -107,25 +109,28 @@ fn read_header(bytes: &[u8], magic: [u8; 4], layout: &'static str) -> Result<[u1
     let bad = |reason: String| WireError { layout, reason };
     if bytes.len() < HEADER_LEN {
         return Err(bad(format!(
-            "{} bytes is shorter than the {HEADER_LEN}-byte header",
+            "payload is {} bytes, shorter than the {HEADER_LEN}-byte header",
             bytes.len()
         )));
     }
     if bytes[..4] != magic {
         return Err(bad(format!(
-            "magic {:?} is not {layout:?}",
-            String::from_utf8_lossy(&bytes[..4])
+            "bad magic b'{}', expected b'{}'",
+            bytes[..4].escape_ascii(),
+            magic.escape_ascii()
         )));
     }
     let version = u16_at(bytes, 4);
     if version != VERSION {
         return Err(bad(format!(
-            "version {version} is not supported (expected {VERSION})"
+            "unsupported version {version} (this reader knows {VERSION})"
         )));
     }
     let header_len = u16_at(bytes, 6);
     if usize::from(header_len) != HEADER_LEN {
-        return Err(bad(format!("header_len {header_len} is not {HEADER_LEN}")));
+        return Err(bad(format!(
+            "header_len is {header_len}, expected {HEADER_LEN}"
+        )));
     }
     Ok([
         u16_at(bytes, 8),
@@ -172,19 +177,32 @@ pub fn encode_depth(
     }
 }
 
-/// Decodes an `ANDP` message into its header and `(depth_mm, sigma_mm)`, row-major.
+/// Decodes an `ANDP` message into its header and `(depth_mm, sigma_mm)`, row-major. A map
+/// with no pixels, a downsampling of 0 and flag bits this version does not define are
+/// errors, as a length that differs from the header's size.
 pub fn decode_depth(bytes: &[u8]) -> Result<(DepthHeader, Vec<u16>, Vec<u16>), WireError> {
+    let bad = |reason: String| WireError {
+        layout: "ANDP",
+        reason,
+    };
     let [width, height, downsample, flags] = read_header(bytes, DEPTH_MAGIC, "ANDP")?;
+    if width == 0 || height == 0 {
+        return Err(bad(format!("empty frame ({width}x{height})")));
+    }
+    if downsample == 0 {
+        return Err(bad("downsample is 0, must be >= 1".to_owned()));
+    }
+    let unknown_flags = flags & !DEPTH_FLAG_FAILSAFE;
+    if unknown_flags != 0 {
+        return Err(bad(format!("unknown flag bits 0x{unknown_flags:04x} set")));
+    }
     let pixels = usize::from(width) * usize::from(height);
     let expected = HEADER_LEN + 4 * pixels;
     if bytes.len() != expected {
-        return Err(WireError {
-            layout: "ANDP",
-            reason: format!(
-                "{} bytes, but a {width}x{height} map takes {expected}",
-                bytes.len()
-            ),
-        });
+        return Err(bad(format!(
+            "payload is {} bytes; a {width}x{height} frame needs {expected}",
+            bytes.len()
+        )));
     }
     let values: Vec<u16> = bytes[HEADER_LEN..]
         .chunks_exact(2)
@@ -258,7 +276,7 @@ pub fn decode_frame_into(
     let expected = HEADER_LEN + bytes_per_pixel * usize::from(width) * usize::from(height);
     if bytes.len() != expected {
         return Err(bad(format!(
-            "{} bytes, but a {width}x{height} frame takes {expected}",
+            "payload is {} bytes; a {width}x{height} frame needs {expected}",
             bytes.len()
         )));
     }
@@ -376,5 +394,45 @@ mod tests {
                 .to_string()
                 .contains("magic")
         );
+    }
+
+    /// An `ANDP` header with the given size, downsampling and flags, and `body_len` bytes.
+    fn depth_message(
+        width: u16,
+        height: u16,
+        downsample: u16,
+        flags: u16,
+        body_len: usize,
+    ) -> Vec<u8> {
+        let mut bytes = b"ANDP".to_vec();
+        for field in [1, 32, width, height, downsample, flags] {
+            bytes.extend_from_slice(&field.to_le_bytes());
+        }
+        bytes.extend_from_slice(&[0; 16]);
+        bytes.resize(HEADER_LEN + body_len, 0);
+        bytes
+    }
+
+    #[test]
+    fn depth_messages_without_pixels_downsampling_or_known_flags_are_refused() {
+        let cases = [
+            (depth_message(0, 2, 1, 0, 0), "empty frame (0x2)"),
+            (depth_message(3, 0, 1, 0, 0), "empty frame (3x0)"),
+            (depth_message(1, 1, 0, 0, 4), "downsample is 0"),
+            (depth_message(1, 1, 1, 0b110, 4), "unknown flag bits 0x0006"),
+            (
+                depth_message(3, 2, 1, 0, 23),
+                "payload is 55 bytes; a 3x2 frame needs 56",
+            ),
+        ];
+        for (bytes, needle) in cases {
+            let err = decode_depth(&bytes).unwrap_err();
+            assert_eq!(err.layout, "ANDP");
+            assert!(err.reason.contains(needle), "{needle}: {err}");
+        }
+        let (header, depth_mm, sigma_mm) =
+            decode_depth(&depth_message(1, 1, 1, DEPTH_FLAG_FAILSAFE, 4)).unwrap();
+        assert_eq!((header.width, header.height, header.meta.flags), (1, 1, 1));
+        assert_eq!((depth_mm, sigma_mm), (vec![0], vec![0]));
     }
 }
