@@ -676,16 +676,18 @@ impl Planner {
     /// `None` when no pixel is free.
     fn free_space_dodge(&mut self, is_free: impl Fn(usize, usize) -> bool) -> Option<[f64; 2]> {
         let (row, column) = self.largest_free_centroid(is_free)?;
-        let gain = self.config.free_space_gain;
         let intrinsics = &self.intrinsics;
-        let mut dodge = [
-            gain * (column - intrinsics.cx_px) / intrinsics.fx_px,
-            gain * (row - intrinsics.cy_px) / intrinsics.fy_px,
+        let offset = [
+            (column - intrinsics.cx_px) / intrinsics.fx_px,
+            (row - intrinsics.cy_px) / intrinsics.fy_px,
         ];
+        let mut dodge = offset.map(|o| self.config.free_space_gain * o);
         if self.limit_share(dodge) < WEAK_DODGE_SHARE {
             let config = &self.config;
             let sidestep = WEAK_DODGE_SHARE * config.max_lateral_mps / config.forward_speed_mps;
-            dodge[0] = if dodge[0] < 0.0 { -sidestep } else { sidestep };
+            // The side comes from the centroid itself: with a zero gain the dodge is ±0 and
+            // says nothing (a −0.0 once sent a sidestep toward the obstacle).
+            dodge[0] = if offset[0] < 0.0 { -sidestep } else { sidestep };
         }
         Some(dodge)
     }
@@ -803,5 +805,7 @@ impl Planner {
     }
 }
 
+#[cfg(test)]
+mod properties;
 #[cfg(test)]
 mod tests;

@@ -544,6 +544,21 @@ fn foreground_mode_steers_toward_free_space_on_the_right() {
 }
 
 #[test]
+fn a_zero_free_space_gain_sidesteps_toward_the_free_side() {
+    // Foreground over the right 40 columns blocks the centre; the free centroid is on the
+    // left (column 11.5). With no gain the steer is zero, so the weak-dodge sidestep alone
+    // moves: 0.1 of max_lateral_mps to the left, never toward the obstacle.
+    let mut mask = Array2::from_elem((48, 64), false);
+    mask.slice_mut(s![.., 24..]).fill(true);
+    let config = PlannerConfig {
+        free_space_gain: 0.0,
+        ..PlannerConfig::default()
+    };
+    let plan = plan_mask(config, &mask);
+    assert!(close(plan.target.right_mps, -0.1, 1e-7), "{plan:?}");
+}
+
+#[test]
 fn foreground_mode_picks_the_largest_free_region() {
     let mut mask = Array2::from_elem((48, 64), false);
     // A pole over columns 30..38 leaves 30 free columns on the left, 26 on the right.
