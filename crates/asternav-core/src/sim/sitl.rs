@@ -34,8 +34,8 @@ use super::render::RenderedFrame;
 use crate::onboard::config::{CameraSource, OnboardConfig};
 use crate::onboard::mavlink_link::{CopterMode, SETPOINT_FRAME};
 use crate::onboard::telemetry::open_session;
-use crate::onboard::wire::{FrameEncoding, FrameHeader, encode_frame};
 use crate::planner::VelocityCommand;
+use crate::wire::{FrameEncoding, FrameHeader, encode_frame};
 
 /// ArduCopter's system and autopilot component ids.
 const AUTOPILOT_SYSTEM: u8 = 1;
