@@ -213,7 +213,7 @@ fn bank_and_renderer(config: &OnboardConfig) -> Result<(PsfBank, Renderer)> {
     Ok((bank, renderer))
 }
 
-fn millimetres(depth_m: ArrayView2<'_, f32>) -> Array2<u16> {
+fn millimetres(depth_m: &ArrayView2<'_, f32>) -> Array2<u16> {
     depth_m.mapv(|z| (z * 1000.0).round().clamp(0.0, 65535.0) as u16)
 }
 
@@ -246,11 +246,11 @@ fn render_frame(args: &RenderArgs) -> Result<()> {
     write_gray16_png(&args.out.join("image.png"), &image)?;
     write_gray16_png(
         &args.out.join("depth_true.png"),
-        &millimetres(frame.depth_m.view()),
+        &millimetres(&frame.depth_m.view()),
     )?;
     write_gray16_png(
         &args.out.join("depth_estimated.png"),
-        &millimetres(perception.depth_m()),
+        &millimetres(&perception.depth_m()),
     )?;
     let summary = serde_json::json!({
         "scene": scene.name,
