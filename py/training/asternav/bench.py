@@ -381,12 +381,12 @@ def draw(result: Mapping[str, Any], folder: Path) -> list[Path]:
         written.append(folder / "fig7.png")
         fig.savefig(written[-1], dpi=110)
         plt.close(fig)
-    for name, key in (("fig8", "held_out_l1_pct"), ("fig10", "held_out_l1_pct")):
-        rows = result.get(name)
-        if not rows:
+    for name in ("fig8", "fig10"):
+        bars: Mapping[str, Mapping[str, float]] = result.get(name) or {}
+        if not bars:
             continue
-        fig, ax = plt.subplots(figsize=(1.8 + 1.2 * len(rows), 3.2))
-        ax.bar(list(rows), [m[key] for m in rows.values()])
+        fig, ax = plt.subplots(figsize=(1.8 + 1.2 * len(bars), 3.2))
+        ax.bar(list(bars), [m["held_out_l1_pct"] for m in bars.values()])
         ax.set_ylabel("held-out % l1")
         ax.tick_params(axis="x", labelrotation=30)
         fig.tight_layout()
