@@ -13,7 +13,7 @@ MODEL ?= models/asternet-lite.onnx
 # The onboard runtime: its cargo features, its binaries, and the ONNX Runtime library the
 # PyPI wheel ships (found after `install`, hence `=`, evaluated when used).
 TARGET_DIR := $(or $(CARGO_TARGET_DIR),target)
-ONBOARD_FEATURES ?= onboard,v4l2
+ONBOARD_FEATURES ?= onboard,v4l2,tls
 ONBOARD := $(TARGET_DIR)/debug/asternav-onboard
 ONBOARD_RELEASE := $(TARGET_DIR)/release/asternav-onboard
 ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
@@ -97,7 +97,7 @@ test: install lint test-rust test-python ## install, then run every check and te
 
 lint: ## formatting and lints, Rust and Python
 	cargo fmt --all -- --check
-	cargo clippy --workspace --all-targets --locked --features asternav-core/onboard,asternav-core/v4l2 -- -D warnings
+	cargo clippy --workspace --all-targets --locked --features asternav-core/onboard,asternav-core/v4l2,asternav-core/tls -- -D warnings
 	$(BIN)/ruff check py
 	$(BIN)/ruff format --check py
 	$(BIN)/mypy

@@ -150,6 +150,47 @@ def test_records_companion_heartbeats_and_obstacle_distances(
     assert obstacle.frame == mavlink.MAV_FRAME_BODY_FRD
 
 
+def offer_setpoints(port: int, autopilot: FakeAutopilot, key: bytes | None) -> bool:
+    """A companion signing with ``key`` (or not) sends setpoints; whether the autopilot kept
+    them. When it did, the companion also checks the autopilot's heartbeat signature."""
+    companion = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{port}",
+        dialect="ardupilotmega",
+        source_system=1,
+        source_component=ONBOARD_COMPONENT,
+    )
+    if key is not None:
+        companion.setup_signing(key, sign_outgoing=True)
+    try:
+        since = time.monotonic()
+        for _ in range(3):
+            companion.mav.set_position_target_local_ned_send(
+                0, 1, 1, mavlink.MAV_FRAME_BODY_OFFSET_NED, VELOCITY_ONLY,
+                0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+            time.sleep(0.05)
+        if not autopilot.wait_for(lambda: bool(autopilot.setpoints(since=since)), 1.0):
+            return False
+        assert next_heartbeat(companion).get_signed()
+        return True
+    finally:
+        companion.close()
+
+
+def test_a_signing_autopilot_signs_and_hears_only_its_key() -> None:
+    key = bytes(range(100, 132))
+    port = free_udp_port()
+    with FakeAutopilot(
+        f"udpin:127.0.0.1:{port}", heartbeat_period_s=PERIOD_S, signing_key=key
+    ) as autopilot:
+        # Unsigned and wrongly signed companions first, then the right key on the same autopilot.
+        assert not offer_setpoints(port, autopilot, None)
+        assert not offer_setpoints(port, autopilot, bytes([0xEE] * 32))
+        assert offer_setpoints(port, autopilot, key)
+    with pytest.raises(AutopilotError, match="signing_key must be 32 bytes, got 31"):
+        FakeAutopilot(f"udpin:127.0.0.1:{port}", signing_key=bytes(31))
+
+
 def test_wait_for_gives_up_at_its_timeout(link: tuple[FakeAutopilot, Any]) -> None:
     autopilot, _ = link
     start = time.monotonic()

@@ -15,7 +15,9 @@ use asternav_core::onboard::mavlink_link::{
     OBSTACLE_UNKNOWN_CM, obstacle_sectors,
 };
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
-use mavlink::{Connectable, MavConnection, MavHeader, MessageData, UdpConfig, UdpMode};
+use mavlink::{
+    Connectable, MavConnection, MavHeader, MessageData, SigningConfig, UdpConfig, UdpMode,
+};
 use ndarray::Array2;
 
 const AUTOPILOT_SYSTEM: u8 = 1;
@@ -72,13 +74,19 @@ struct AutopilotPeer {
 
 impl AutopilotPeer {
     fn start() -> (Self, u16) {
+        Self::start_signed(None)
+    }
+
+    /// An autopilot that signs with, and requires, `signing`'s key (when given).
+    fn start_signed(signing: Option<SigningConfig>) -> (Self, u16) {
         let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
         let port = socket.local_addr().unwrap().port();
-        let connection = UdpConfig::from_socket(socket, UdpMode::Udpin)
+        let mut connection = UdpConfig::from_socket(socket, UdpMode::Udpin)
             .unwrap()
             .read_timeout(Duration::from_millis(20))
             .connect::<MavMessage>()
             .unwrap();
+        connection.setup_signing(signing);
         let connection = Arc::new(connection);
         let state: PeerState = Arc::new(Mutex::new(Some((4, true))));
         let received: Received = Arc::default();
@@ -612,4 +620,205 @@ fn obstacle_sectors_refuses_bad_input_by_name() {
         Err(MavlinkError::InvalidArgument { name, .. }) => assert_eq!(name, "depth_m"),
         other => panic!("expected InvalidArgument, got {other:?}"),
     }
+}
+
+const SIGNING_KEY: [u8; 32] = *b"an example 32-byte signing key!!";
+
+/// A key file for `key`, private to its owner as the link requires.
+fn key_file(dir: &std::path::Path, key: &[u8]) -> std::path::PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let path = dir.join("mavlink-signing.key");
+    std::fs::write(&path, key).unwrap();
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+    path
+}
+
+fn signed_link_config(url: String, key_file: std::path::PathBuf) -> MavlinkConfig {
+    MavlinkConfig {
+        signing_key_file: Some(key_file),
+        ..link_config(url)
+    }
+}
+
+#[test]
+fn a_signed_link_flies_with_a_signed_autopilot_and_ignores_others() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = key_file(dir.path(), &SIGNING_KEY);
+
+    // Same key: heard, and our setpoints pass the autopilot's check (it refuses unsigned).
+    let (peer, port) =
+        AutopilotPeer::start_signed(Some(SigningConfig::new(SIGNING_KEY, 1, true, false)));
+    let link = MavlinkLink::connect(&signed_link_config(
+        format!("udpout:127.0.0.1:{port}"),
+        key.clone(),
+    ))
+    .unwrap();
+    assert!(wait_until(Duration::from_secs(3), || link
+        .status()
+        .accepts_setpoints()));
+    let sent_at = Instant::now();
+    assert!(link.send_hold().unwrap());
+    assert!(wait_until(Duration::from_secs(1), || !peer
+        .setpoints_since(sent_at)
+        .is_empty()));
+    let status = link.status();
+    assert_eq!(
+        (status.rejected_unsigned, status.rejected_bad_signature),
+        (0, 0)
+    );
+    link.shutdown();
+    peer.stop();
+
+    // Another key, or none: never heard; the refusals are counted by kind.
+    for signing in [None, Some(SigningConfig::new([0x42; 32], 1, true, false))] {
+        let wrong_key = signing.is_some();
+        let (peer, port) = AutopilotPeer::start_signed(signing);
+        let link = MavlinkLink::connect(&signed_link_config(
+            format!("udpout:127.0.0.1:{port}"),
+            key.clone(),
+        ))
+        .unwrap();
+        let refused = |status: &asternav_core::onboard::mavlink_link::AutopilotStatus| {
+            if wrong_key {
+                (status.rejected_bad_signature, status.rejected_unsigned)
+            } else {
+                (status.rejected_unsigned, status.rejected_bad_signature)
+            }
+        };
+        assert!(wait_until(Duration::from_secs(3), || refused(
+            &link.status()
+        )
+        .0 >= 5));
+        let status = link.status();
+        assert_eq!(status.link, LinkState::NeverSeen, "wrong key: {wrong_key}");
+        assert_eq!(refused(&status).1, 0);
+        assert!(!link.send_hold().unwrap());
+        link.shutdown();
+        let received = peer.stop();
+        if !wrong_key {
+            // The unsigned autopilot reads our (signed) heartbeats: only we refuse.
+            assert!(
+                received
+                    .iter()
+                    .any(|(_, _, message)| matches!(message, MavMessage::HEARTBEAT(_)))
+            );
+        }
+    }
+
+    // accept_unsigned lets an unsigned autopilot fly the link.
+    let (peer, port) = AutopilotPeer::start();
+    let link = MavlinkLink::connect(&MavlinkConfig {
+        accept_unsigned: true,
+        ..signed_link_config(format!("udpout:127.0.0.1:{port}"), key)
+    })
+    .unwrap();
+    assert!(wait_until(Duration::from_secs(3), || link
+        .status()
+        .accepts_setpoints()));
+    link.shutdown();
+    peer.stop();
+}
+
+#[test]
+fn unusable_signing_key_files_are_named() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let readable = dir.path().join("readable.key");
+    std::fs::write(&readable, SIGNING_KEY).unwrap();
+    std::fs::set_permissions(&readable, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let short = dir.path().join("short.key");
+    std::fs::write(&short, b"0123").unwrap();
+    std::fs::set_permissions(&short, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let cases = [
+        (dir.path().join("missing.key"), "cannot open"),
+        (readable, "mode 644"),
+        (short, "found 4 bytes"),
+    ];
+    for (path, reason) in cases {
+        let config = signed_link_config("udpout:127.0.0.1:14550".to_owned(), path.clone());
+        match MavlinkLink::connect(&config) {
+            Err(error @ MavlinkError::SigningKey { .. }) => {
+                let text = error.to_string();
+                assert!(text.contains("mavlink.signing_key_file"), "{text}");
+                assert!(text.contains(&path.display().to_string()), "{text}");
+                assert!(text.contains(reason), "{text}");
+            }
+            Err(other) => panic!("{}: expected SigningKey, got {other}", path.display()),
+            Ok(_) => panic!("{}: accepted", path.display()),
+        }
+    }
+}
+
+#[test]
+fn a_signed_serial_link_flies_and_stops_promptly_when_the_port_is_silent() {
+    use mavlink::SigningData;
+    use std::io::ErrorKind;
+    let dir = tempfile::tempdir().unwrap();
+    let key = key_file(dir.path(), &SIGNING_KEY);
+    // A pseudo-terminal: the link opens the slave by name, the autopilot talks on the master.
+    let (master, slave) = serialport::TTYPort::pair().unwrap();
+    let device = serialport::SerialPort::name(&slave).unwrap();
+    let link =
+        MavlinkLink::connect(&signed_link_config(format!("serial:{device}:921600"), key)).unwrap();
+
+    let signing = Arc::new(SigningData::from_config(SigningConfig::new(
+        SIGNING_KEY,
+        1,
+        true,
+        false,
+    )));
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut writer = master.try_clone_native().unwrap();
+    let beat = {
+        let (signing, stop) = (signing.clone(), stop.clone());
+        thread::spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                mavlink::write_v2_msg_signed(
+                    &mut writer,
+                    autopilot_header(),
+                    &copter_heartbeat(4, true),
+                    Some(&signing),
+                )
+                .unwrap();
+                thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    assert!(wait_until(Duration::from_secs(3), || link
+        .status()
+        .accepts_setpoints()));
+    assert!(link.send_hold().unwrap());
+    // Our frames must pass the autopilot's signature check to be read at all.
+    let mut reader = mavlink::MavlinkReader::new(master);
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let mut setpoint = None;
+    while setpoint.is_none() && Instant::now() < deadline {
+        match reader.read_any_message_signed::<MavMessage>(Some(&signing)) {
+            Ok((_, MavMessage::SET_POSITION_TARGET_LOCAL_NED(data))) => setpoint = Some(data),
+            Ok(_) => {}
+            Err(mavlink::error::MessageReadError::Io(e)) if e.kind() == ErrorKind::TimedOut => {}
+            Err(other) => panic!("autopilot read: {other}"),
+        }
+    }
+    let setpoint = setpoint.expect("no signed setpoint on the serial port");
+    assert_eq!((setpoint.vx, setpoint.vy, setpoint.vz), (0.0, 0.0, 0.0));
+    let status = link.status();
+    assert_eq!(
+        (status.rejected_unsigned, status.rejected_bad_signature),
+        (0, 0)
+    );
+
+    // A silent port: the receiver's reads give up after recv_timeout_s (0.1 s), so stopping
+    // cannot hang on a read that waits for bytes.
+    stop.store(true, Ordering::Relaxed);
+    beat.join().unwrap();
+    thread::sleep(Duration::from_millis(300));
+    let stopping = Instant::now();
+    link.shutdown();
+    assert!(
+        stopping.elapsed() < Duration::from_secs(2),
+        "shutdown took {:?}",
+        stopping.elapsed()
+    );
+    drop(slave);
 }

@@ -75,6 +75,10 @@ class FakeAutopilot:
     ``armed``) and records every message it receives. With ``udpin:HOST:PORT`` pymavlink
     answers the last sender, so a companion on ``udpout:HOST:PORT`` hears the heartbeats
     once it has sent its first message. Use it as a context manager, or call :meth:`close`.
+
+    With ``signing_key`` (32 bytes) it signs what it sends with MAVLink 2 message signing,
+    as ArduPilot does after ``SETUP_SIGNING``, and, like ArduPilot, drops every received
+    message that is not signed with that key.
     """
 
     def __init__(
@@ -85,6 +89,7 @@ class FakeAutopilot:
         armed: bool = True,
         system_id: int = 1,
         heartbeat_period_s: float = 1.0,
+        signing_key: bytes | None = None,
     ) -> None:
         # pymavlink picks MAVLink 1 or 2 from this variable when it is first imported.
         os.environ["MAVLINK20"] = "1"
@@ -96,6 +101,8 @@ class FakeAutopilot:
             raise AutopilotError(f"system_id must be in 1..255, got {system_id}")
         if not heartbeat_period_s > 0:
             raise AutopilotError(f"heartbeat_period_s must be > 0, got {heartbeat_period_s}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise AutopilotError(f"signing_key must be 32 bytes, got {len(signing_key)}")
         self._custom_mode = self._mode_number(mode)
         self._armed = armed
         self._period_s = heartbeat_period_s
@@ -107,6 +114,8 @@ class FakeAutopilot:
             )
         except (OSError, ValueError) as err:
             raise AutopilotError(f"cannot open MAVLink endpoint {listen!r}: {err}") from err
+        if signing_key is not None:
+            self._connection.setup_signing(signing_key, sign_outgoing=True)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._setpoints: list[Setpoint] = []

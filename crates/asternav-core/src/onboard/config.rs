@@ -262,7 +262,10 @@ impl Default for ControlConfig {
     }
 }
 
-/// `[telemetry]`: what is published on Zenoh, where and how often.
+/// `[telemetry]`: what is published on Zenoh, where and how often, and over what.
+///
+/// The runtime only publishes: it declares no subscriber or queryable of its own (the
+/// Zenoh camera, when chosen, subscribes to its one key), and Zenoh's admin space is off.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TelemetryConfig {
@@ -270,7 +273,8 @@ pub struct TelemetryConfig {
     pub enabled: bool,
     /// Key expressions are `<prefix>/depth`, `/cmd`, `/state` and `/stats`.
     pub prefix: String,
-    /// Zenoh endpoints to connect to, e.g. `["tcp/192.168.1.10:7447"]` (TCP only).
+    /// Zenoh endpoints to connect to, e.g. `["tcp/192.168.1.10:7447"]`; `tls/HOST:PORT`
+    /// with the `tls` build.
     pub connect: Vec<String>,
     /// Zenoh endpoints to listen on, so subscribers can connect directly.
     pub listen: Vec<String>,
@@ -280,6 +284,19 @@ pub struct TelemetryConfig {
     pub depth_downsample: u16,
     /// Stats messages per second (0.1–10).
     pub stats_rate_hz: f64,
+    /// TLS (`tls/` endpoints): the PEM certificate of the CA that signed the peers'
+    /// certificates; checks the routers we connect to, and with `tls_mutual` the peers
+    /// that connect to us.
+    pub tls_root_ca_certificate: Option<PathBuf>,
+    /// TLS: our PEM certificate, shown when listening (and when connecting, with
+    /// `tls_mutual`).
+    pub tls_certificate: Option<PathBuf>,
+    /// TLS: the PEM private key of `tls_certificate`; readable by its owner only, and
+    /// never logged.
+    pub tls_private_key: Option<PathBuf>,
+    /// TLS: require a certificate from the CA of every peer (mutual TLS), and show ours
+    /// when connecting.
+    pub tls_mutual: bool,
 }
 
 impl Default for TelemetryConfig {
@@ -292,6 +309,10 @@ impl Default for TelemetryConfig {
             depth_rate_hz: 5.0,
             depth_downsample: 4,
             stats_rate_hz: 1.0,
+            tls_root_ca_certificate: None,
+            tls_certificate: None,
+            tls_private_key: None,
+            tls_mutual: false,
         }
     }
 }
@@ -380,6 +401,10 @@ impl OnboardConfig {
             self.optics.bank.as_mut(),
             self.perception.onnxruntime_library.as_mut(),
             self.perception.tensorrt_engine_cache.as_mut(),
+            self.mavlink.signing_key_file.as_mut(),
+            self.telemetry.tls_root_ca_certificate.as_mut(),
+            self.telemetry.tls_certificate.as_mut(),
+            self.telemetry.tls_private_key.as_mut(),
         ]
         .into_iter()
         .flatten()
@@ -507,23 +532,120 @@ impl OnboardConfig {
                 format!("{prefix:?} is not a plain Zenoh key (no wildcards, no trailing slash)"),
             ));
         }
-        for (key, endpoints) in [
-            ("telemetry.connect", &telemetry.connect),
-            ("telemetry.listen", &telemetry.listen),
-        ] {
-            if let Some(bad) = endpoints.iter().find(|e| !e.starts_with("tcp/")) {
-                return Err(ConfigError::invalid(
-                    key,
-                    format!("{bad:?}: only tcp/HOST:PORT endpoints are built in"),
-                ));
-            }
-        }
+        telemetry.validate_transport()?;
         self.planner
             .validate()
             .map_err(|e| ConfigError::invalid("planner", e.to_string()))?;
         self.mavlink
             .validate()
             .map_err(|e| ConfigError::invalid("mavlink", e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// One of the TLS files of `[telemetry]`, as [`TelemetryConfig::validate_transport`] checks it.
+struct TlsFile<'a> {
+    key: &'static str,
+    path: Option<&'a Path>,
+    /// The endpoints need it.
+    needed: bool,
+    why: &'static str,
+    /// Must be private to its owner ([`super::secrets::open_private`]).
+    secret: bool,
+}
+
+impl TelemetryConfig {
+    /// Endpoints are `tcp/` or (in the `tls` build) `tls/`. TLS needs its files: a
+    /// certificate and key to listen, a CA to connect, all three for mutual TLS. TLS files
+    /// without any `tls/` endpoint are refused too, since the operator meant to encrypt.
+    /// The files must be readable, and the private key private to its owner.
+    fn validate_transport(&self) -> Result<(), ConfigError> {
+        let mut uses_tls = [false; 2];
+        for ((key, endpoints), uses_tls) in [
+            ("telemetry.connect", &self.connect),
+            ("telemetry.listen", &self.listen),
+        ]
+        .into_iter()
+        .zip(&mut uses_tls)
+        {
+            for endpoint in endpoints {
+                match endpoint.split_once('/') {
+                    Some(("tcp", _)) => {}
+                    Some(("tls", _)) if cfg!(feature = "tls") => *uses_tls = true,
+                    Some(("tls", _)) => {
+                        return Err(ConfigError::invalid(
+                            key,
+                            format!(
+                                "{endpoint:?}: tls/ endpoints need asternav-onboard built \
+                                 with the `tls` cargo feature"
+                            ),
+                        ));
+                    }
+                    _ => {
+                        return Err(ConfigError::invalid(
+                            key,
+                            format!(
+                                "{endpoint:?}: only tcp/HOST:PORT and tls/HOST:PORT \
+                                 endpoints are supported"
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
+        let [connects_tls, listens_tls] = uses_tls;
+        let files = [
+            TlsFile {
+                key: "telemetry.tls_root_ca_certificate",
+                path: self.tls_root_ca_certificate.as_deref(),
+                needed: connects_tls || self.tls_mutual,
+                why: "to check the peers' certificates",
+                secret: false,
+            },
+            TlsFile {
+                key: "telemetry.tls_certificate",
+                path: self.tls_certificate.as_deref(),
+                needed: listens_tls || self.tls_mutual,
+                why: "to listen on tls/ or for tls_mutual",
+                secret: false,
+            },
+            TlsFile {
+                key: "telemetry.tls_private_key",
+                path: self.tls_private_key.as_deref(),
+                needed: listens_tls || self.tls_mutual,
+                why: "to listen on tls/ or for tls_mutual",
+                secret: true,
+            },
+        ];
+        let configured = files.iter().any(|file| file.path.is_some()) || self.tls_mutual;
+        if configured && !connects_tls && !listens_tls {
+            return Err(ConfigError::invalid(
+                "telemetry.listen",
+                "TLS is configured but no endpoint is tls/, so telemetry would go out \
+                 unencrypted",
+            ));
+        }
+        for file in files {
+            let Some(path) = file.path else {
+                if file.needed {
+                    return Err(ConfigError::invalid(
+                        file.key,
+                        format!("is needed {}", file.why),
+                    ));
+                }
+                continue;
+            };
+            let opened = if file.secret {
+                super::secrets::open_private(path).map(drop)
+            } else {
+                std::fs::File::open(path)
+                    .map(drop)
+                    .map_err(|e| e.to_string())
+            };
+            opened.map_err(|reason| {
+                ConfigError::invalid(file.key, format!("{}: {reason}", path.display()))
+            })?;
+        }
         Ok(())
     }
 }
@@ -617,17 +739,128 @@ mod tests {
         }
     }
 
+    /// A CA, certificate and key in `dir` (contents do not matter to the checks), the key
+    /// private to its owner unless `key_mode` says otherwise.
+    fn tls_files(dir: &Path, key_mode: u32) -> [PathBuf; 3] {
+        use std::os::unix::fs::PermissionsExt;
+        let files = ["ca.pem", "drone.pem", "drone.key"].map(|name| dir.join(name));
+        for file in &files {
+            std::fs::write(file, "-----BEGIN PLACEHOLDER-----\n").unwrap();
+        }
+        std::fs::set_permissions(&files[2], std::fs::Permissions::from_mode(key_mode)).unwrap();
+        files
+    }
+
+    fn tls_config(files: &[PathBuf; 3], listen: &str, connect: &[&str]) -> TelemetryConfig {
+        TelemetryConfig {
+            listen: vec![listen.to_owned()],
+            connect: connect.iter().map(|e| (*e).to_owned()).collect(),
+            tls_root_ca_certificate: Some(files[0].clone()),
+            tls_certificate: Some(files[1].clone()),
+            tls_private_key: Some(files[2].clone()),
+            ..TelemetryConfig::default()
+        }
+    }
+
+    #[cfg(feature = "tls")]
+    #[test]
+    fn tls_needs_its_files_a_private_key_and_a_tls_endpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let files = tls_files(dir.path(), 0o600);
+        let full = tls_config(&files, "tls/0.0.0.0:7447", &["tls/router:7447"]);
+        full.validate_transport().unwrap();
+        TelemetryConfig {
+            tls_mutual: true,
+            ..full.clone()
+        }
+        .validate_transport()
+        .unwrap();
+        let cases = [
+            (
+                TelemetryConfig {
+                    tls_certificate: None,
+                    ..full.clone()
+                },
+                "telemetry.tls_certificate",
+                "needed",
+            ),
+            (
+                TelemetryConfig {
+                    tls_root_ca_certificate: None,
+                    ..full.clone()
+                },
+                "telemetry.tls_root_ca_certificate",
+                "needed",
+            ),
+            (
+                TelemetryConfig {
+                    listen: vec!["tcp/127.0.0.1:7447".to_owned()],
+                    connect: Vec::new(),
+                    ..full.clone()
+                },
+                "telemetry.listen",
+                "unencrypted",
+            ),
+            (
+                TelemetryConfig {
+                    tls_private_key: Some(dir.path().join("missing.key")),
+                    ..full.clone()
+                },
+                "telemetry.tls_private_key",
+                "missing.key",
+            ),
+        ];
+        for (config, key, reason) in cases {
+            let err = config.validate_transport().unwrap_err().to_string();
+            assert!(err.contains(key) && err.contains(reason), "{err}");
+        }
+        // Listening needs no CA unless mutual, and connecting needs no certificate.
+        TelemetryConfig {
+            tls_root_ca_certificate: None,
+            ..tls_config(&files, "tls/0.0.0.0:7447", &[])
+        }
+        .validate_transport()
+        .unwrap();
+        let shared = dir.path().join("shared");
+        std::fs::create_dir(&shared).unwrap();
+        let open = tls_files(&shared, 0o640);
+        let err = tls_config(&open, "tls/0.0.0.0:7447", &[])
+            .validate_transport()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("telemetry.tls_private_key") && err.contains("mode 640"),
+            "{err}"
+        );
+    }
+
+    #[cfg(not(feature = "tls"))]
+    #[test]
+    fn tls_endpoints_name_the_missing_feature() {
+        let config = TelemetryConfig {
+            listen: vec!["tls/0.0.0.0:7447".to_owned()],
+            ..TelemetryConfig::default()
+        };
+        let err = config.validate_transport().unwrap_err().to_string();
+        assert!(err.contains("`tls` cargo feature"), "{err}");
+    }
+
     #[test]
     fn relative_paths_resolve_against_the_file_and_overrides_against_the_shell() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("onboard.toml");
         std::fs::write(
             &file,
-            "[perception]\nmodel = \"m.onnx\"\n[camera]\nsource = \"replay:frames\"\n",
+            "[perception]\nmodel = \"m.onnx\"\n[camera]\nsource = \"replay:frames\"\n\
+             [mavlink]\nsigning_key_file = \"keys/mavlink.key\"\n",
         )
         .unwrap();
         let mut config = OnboardConfig::load(&file).unwrap();
         assert_eq!(config.perception.model, dir.path().join("m.onnx"));
+        assert_eq!(
+            config.mavlink.signing_key_file,
+            Some(dir.path().join("keys/mavlink.key"))
+        );
         assert_eq!(
             config.camera.source,
             CameraSource::Replay(dir.path().join("frames"))

@@ -10,18 +10,32 @@
 //! Setpoints are gated: [`MavlinkLink::send_velocity`] and [`MavlinkLink::send_hold`] send only
 //! while the autopilot is heard, armed and in GUIDED ([`AutopilotStatus::accepts_setpoints`]),
 //! and report `Ok(false)` otherwise, so the control loop can call them every tick.
+//!
+//! Optionally the link is signed (MAVLink 2 message signing, with the key shared with the
+//! autopilot in `signing_key_file`): every frame we send carries a signature, and a received
+//! frame counts only if its signature matches the key and its timestamp is fresh. Unsigned
+//! frames are refused unless `accept_unsigned` is set. Refused frames are counted in
+//! [`AutopilotStatus`] and logged once per kind, so a peer with the wrong key, or none, is
+//! reported and never heard as the autopilot.
 
 use crate::planner::VelocityCommand;
-use std::io;
+use std::fmt;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega as apm;
-use mavlink::error::{MessageReadError, MessageWriteError};
-use mavlink::{Connectable, ConnectionAddress, MavConnection, MavHeader, Message};
+use mavlink::error::{MessageReadError, MessageWriteError, ParserError};
+use mavlink::{
+    Connectable, ConnectionAddress, MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavConnection,
+    MavHeader, MavlinkReader, Message, SigningConfig, SigningData, consts,
+};
 use ndarray::ArrayView2;
+
+use super::secrets;
 
 /// `MAV_COMP_ID_ONBOARD_COMPUTER`: the component id a companion computer uses.
 pub const ONBOARD_COMPUTER_COMPONENT_ID: u8 = 191;
@@ -47,6 +61,9 @@ const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
 /// First pause after a receive I/O error; doubles per consecutive error up to the maximum.
 const BACKOFF_INITIAL: Duration = Duration::from_millis(10);
 const BACKOFF_MAX: Duration = Duration::from_secs(1);
+/// A key file holds 32 raw bytes or 64 hex digits with some whitespace; anything longer is
+/// not a key file, and is not read further.
+const SIGNING_KEY_FILE_MAX_LEN: usize = 256;
 
 /// Everything that can go wrong on the MAVLink link.
 #[derive(Debug, thiserror::Error)]
@@ -96,6 +113,15 @@ pub enum MavlinkError {
         source: io::Error,
     },
 
+    /// The signing key file is unusable. The reason never quotes the file's contents.
+    #[error("MAVLink signing key (mavlink.signing_key_file) {path}: {reason}")]
+    SigningKey {
+        /// The key file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+
     /// A message could not be encoded (a bug in the message contents, never an I/O problem).
     #[error("cannot encode {message}: {reason}")]
     Encode {
@@ -131,6 +157,16 @@ pub struct MavlinkConfig {
     /// Longest a single read blocks, in seconds, 0.001–1.0 (default 0.1). It bounds how long
     /// [`MavlinkLink::shutdown`] waits for the receiver thread.
     pub recv_timeout_s: f32,
+    /// MAVLink 2 signing: the file holding the secret key shared with the autopilot, as
+    /// 32 raw bytes or 64 hexadecimal digits, readable by its owner only. Unset (the
+    /// default): the link is not signed.
+    pub signing_key_file: Option<PathBuf>,
+    /// The link id stamped into our signatures, 0-255 (default 0).
+    pub signing_link_id: u8,
+    /// With signing on, accept unsigned frames (MAVLink 1 included) as well (default false:
+    /// only frames signed with the key count). Frames with a bad signature or a stale
+    /// timestamp are always refused.
+    pub accept_unsigned: bool,
 }
 
 impl Default for MavlinkConfig {
@@ -144,6 +180,9 @@ impl Default for MavlinkConfig {
             heartbeat_timeout_s: 3.0,
             send_obstacle_distance: false,
             recv_timeout_s: 0.1,
+            signing_key_file: None,
+            signing_link_id: 0,
+            accept_unsigned: false,
         }
     }
 }
@@ -207,6 +246,68 @@ fn check_url(url: &str) -> Result<(), String> {
             }
         }
         other => Err(format!("unsupported scheme {other:?}; {EXPECTED}")),
+    }
+}
+
+/// A MAVLink 2 signing secret: the 32 bytes ArduPilot keeps after `SETUP_SIGNING`. Its
+/// `Debug` output hides the bytes.
+#[derive(Clone, PartialEq, Eq)]
+pub struct SigningKey([u8; 32]);
+
+impl fmt::Debug for SigningKey {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("SigningKey(..)")
+    }
+}
+
+impl SigningKey {
+    /// Reads a key file: exactly 32 raw bytes, or 64 hexadecimal digits (surrounding
+    /// whitespace allowed). The file must be private to its owner ([`secrets::open_private`]).
+    ///
+    /// # Errors
+    /// [`MavlinkError::SigningKey`] naming the file and the problem.
+    pub fn load(path: &Path) -> Result<Self, MavlinkError> {
+        secrets::read_private(path, SIGNING_KEY_FILE_MAX_LEN)
+            .and_then(|bytes| Self::from_file_contents(&bytes))
+            .map_err(|reason| MavlinkError::SigningKey {
+                path: path.to_path_buf(),
+                reason,
+            })
+    }
+
+    /// Parses a key file's contents (see [`SigningKey::load`]).
+    ///
+    /// # Errors
+    /// A reason that describes the contents' shape, never the contents.
+    pub fn from_file_contents(bytes: &[u8]) -> Result<Self, String> {
+        let hex = bytes.trim_ascii();
+        let key = if bytes.len() == 32 {
+            // A random key is all hex digits with odds of about 1e-34: this is half a hex key.
+            if bytes.iter().all(u8::is_ascii_hexdigit) {
+                return Err("32 hexadecimal digits are half a key: write all 64 digits, or                      the 32 raw bytes"
+                    .to_owned());
+            }
+            <[u8; 32]>::try_from(bytes).map_err(|_| "not 32 bytes".to_owned())?
+        } else if hex.len() == 64 {
+            let digits: Option<Vec<u32>> =
+                hex.iter().map(|&c| char::from(c).to_digit(16)).collect();
+            let digits = digits.ok_or("64 characters, but not all are hexadecimal digits")?;
+            let mut key = [0; 32];
+            for (byte, pair) in key.iter_mut().zip(digits.chunks_exact(2)) {
+                *byte = (pair[0] * 16 + pair[1]) as u8;
+            }
+            key
+        } else {
+            return Err(format!(
+                "expected 32 raw bytes or 64 hexadecimal digits, found {} bytes",
+                bytes.len()
+            ));
+        };
+        // ArduPilot reads an all-zero key as "signing off".
+        if key == [0; 32] {
+            return Err("the key is all zeros, which ArduPilot takes as signing off".to_owned());
+        }
+        Ok(Self(key))
     }
 }
 
@@ -326,6 +427,11 @@ pub struct AutopilotStatus {
     /// I/O errors of the background threads (receiving and our HEARTBEAT). Errors of the
     /// caller's own sends are returned to the caller instead.
     pub io_errors: u64,
+    /// With signing on: unsigned frames refused (0 while `accept_unsigned` or signing off).
+    pub rejected_unsigned: u64,
+    /// With signing on: frames refused for a signature that does not match the key, or
+    /// for a timestamp that is not newer than the sender's last one (a replay).
+    pub rejected_bad_signature: u64,
 }
 
 impl AutopilotStatus {
@@ -379,6 +485,8 @@ struct Shared {
     observed: Mutex<Observed>,
     parse_errors: AtomicU64,
     io_errors: AtomicU64,
+    rejected_unsigned: AtomicU64,
+    rejected_bad_signature: AtomicU64,
     stop: StopSignal,
 }
 
@@ -418,25 +526,235 @@ impl Shared {
             component_id: header.component_id,
         };
     }
+
+    /// Counts a frame that signing refused. The first of each kind is logged, with what
+    /// would fix it; the rest only count, so a chatty wrong peer cannot flood the log.
+    fn refuse(&self, refused: &Refused, key_file: &Path) {
+        let counter = match refused.refusal {
+            Refusal::Unsigned => &self.rejected_unsigned,
+            Refusal::BadSignature => &self.rejected_bad_signature,
+        };
+        if counter.fetch_add(1, Ordering::Relaxed) > 0 {
+            return;
+        }
+        let message = apm::MavMessage::default_message_from_id(refused.message_id).map_or_else(
+            || format!("message id {}", refused.message_id),
+            |message| message.message_name().to_owned(),
+        );
+        let (system, component) = (refused.system_id, refused.component_id);
+        match refused.refusal {
+            Refusal::Unsigned => tracing::warn!(
+                "MAVLink signing: ignoring an unsigned {message} from system {system} \
+                 component {component}, because mavlink.accept_unsigned is false; later \
+                 unsigned frames are counted, not logged"
+            ),
+            Refusal::BadSignature => tracing::warn!(
+                "MAVLink signing: ignoring a {message} from system {system} component \
+                 {component} whose signature does not match the key in {} (or whose \
+                 timestamp is stale); later ones are counted, not logged",
+                key_file.display()
+            ),
+        }
+    }
 }
 
-/// How the receiver thread waits for bytes.
+/// Why signing refused a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum ReadMode {
-    /// UDP: `recv` returns a timeout error after the socket's read timeout.
-    Udp,
-    /// Serial: mavlink's `recv` retries timeouts forever, so poll with `try_recv`, whose single
-    /// read blocks for at most the port timeout.
-    Serial,
+enum Refusal {
+    /// No signature (MAVLink 1, or MAVLink 2 without the signed flag).
+    Unsigned,
+    /// A signature that the key does not reproduce, or a timestamp not newer than the
+    /// sender's last one.
+    BadSignature,
 }
 
-type Connection = mavlink::Connection<apm::MavMessage>;
+/// A frame that signing refused, and whose it was.
+#[derive(Debug, Clone, Copy)]
+struct Refused {
+    refusal: Refusal,
+    system_id: u32,
+    component_id: u8,
+    message_id: u32,
+}
 
-/// The open link: a connection plus the receiver and heartbeat threads.
+/// What the receiver makes of one frame that passed the CRC.
+// Made and matched once per frame; boxing the message would allocate per frame instead.
+#[allow(clippy::large_enum_variant)]
+enum Received {
+    /// Accepted by signing (or no signing) and decoded.
+    Message(MavHeader, apm::MavMessage),
+    /// Accepted, but the payload does not decode (e.g. an out-of-range enum).
+    Malformed(ParserError),
+    /// Refused by signing; not decoded.
+    Refused(Refused),
+}
+
+/// The bytes under the link.
+enum Transport {
+    /// mavlink's UDP connection: `udpout` sends to a fixed address, `udpin` replies to the
+    /// last sender. Its raw read gives up after the socket's read timeout.
+    Udp(mavlink::Connection<apm::MavMessage>),
+    /// A serial port read through mavlink's frame reader, whose single read waits at most
+    /// the port timeout. (mavlink's serial connection retries a raw read's timeouts
+    /// forever, so its receiver would never notice a stop.)
+    Serial {
+        reader: Mutex<MavlinkReader<Box<dyn serialport::SerialPort>>>,
+        writer: Mutex<Box<dyn serialport::SerialPort>>,
+    },
+}
+
+impl Transport {
+    /// Opens a URL that [`check_url`] accepted.
+    fn open(url: &str, read_timeout: Duration) -> io::Result<Self> {
+        let invalid = |reason: &str| io::Error::new(io::ErrorKind::InvalidInput, reason);
+        if let Some(rest) = url.strip_prefix("serial:") {
+            let (device, baud) = rest
+                .rsplit_once(':')
+                .ok_or_else(|| invalid("expected serial:DEVICE:BAUD"))?;
+            let baud = baud
+                .parse()
+                .map_err(|_| invalid("the baud rate is not a number"))?;
+            // 8N1 without flow control, as ArduPilot's serial ports run.
+            let port = serialport::new(device, baud)
+                .data_bits(serialport::DataBits::Eight)
+                .parity(serialport::Parity::None)
+                .stop_bits(serialport::StopBits::One)
+                .flow_control(serialport::FlowControl::None)
+                .timeout(read_timeout)
+                .open()?;
+            let writer = port.try_clone()?;
+            return Ok(Self::Serial {
+                reader: Mutex::new(MavlinkReader::new(port)),
+                writer: Mutex::new(writer),
+            });
+        }
+        match ConnectionAddress::parse_address(url)? {
+            ConnectionAddress::Udp(udp) => {
+                let mut connection = udp
+                    .read_timeout(read_timeout)
+                    .connect::<apm::MavMessage>()?;
+                // Autopilots on old firmware or links still speak MAVLink 1; we send MAVLink 2.
+                connection.set_allow_recv_any_version(true);
+                Ok(Self::Udp(connection))
+            }
+            // Unreachable after `check_url`, unless another crate enables more transports.
+            _ => Err(invalid("only udpin, udpout and serial are supported")),
+        }
+    }
+
+    /// The next frame that passes the CRC, MAVLink 1 or 2; a timeout is an I/O error.
+    fn read_frame(&self) -> Result<MAVLinkMessageRaw, MessageReadError> {
+        match self {
+            Self::Udp(connection) => connection.recv_raw(),
+            Self::Serial { reader, .. } => lock(reader).read_any_raw_message::<apm::MavMessage>(),
+        }
+    }
+
+    fn write_frame(&self, frame: MAVLinkV2MessageRaw) -> Result<(), MessageWriteError> {
+        match self {
+            Self::Udp(connection) => connection.send_raw(&MAVLinkMessageRaw::V2(frame)).map(drop),
+            Self::Serial { writer, .. } => lock(writer)
+                .write_all(frame.raw_bytes())
+                .map_err(MessageWriteError::Io),
+        }
+    }
+}
+
+/// MAVLink 2 signing on a signed link.
+struct Signing {
+    /// The key, our link id, our timestamp and each sender's last timestamp.
+    data: SigningData,
+    accept_unsigned: bool,
+    /// Named in log lines; the key itself never is.
+    key_file: PathBuf,
+}
+
+/// The transport plus what every frame needs: a sequence number and, maybe, a signature.
+struct Wire {
+    transport: Transport,
+    signing: Option<Signing>,
+    /// The next sequence number. Held while a frame is written, so numbers follow write order.
+    sequence: Mutex<u8>,
+}
+
+impl Wire {
+    fn send(&self, header: MavHeader, message: &apm::MavMessage) -> Result<(), MavlinkError> {
+        let mut sequence = lock(&self.sequence);
+        let header = MavHeader {
+            sequence: *sequence,
+            ..header
+        };
+        let mut frame = MAVLinkV2MessageRaw::new();
+        match &self.signing {
+            Some(signing) => {
+                frame.serialize_message_for_signing(header, message);
+                signing.data.sign_message(&mut frame);
+            }
+            None => frame.serialize_message(header, message),
+        }
+        *sequence = sequence.wrapping_add(1);
+        let name = message.message_name();
+        self.transport
+            .write_frame(frame)
+            .map_err(|error| match error {
+                MessageWriteError::Io(source) => MavlinkError::Io {
+                    message: name,
+                    source,
+                },
+                other => MavlinkError::Encode {
+                    message: name,
+                    reason: other.to_string(),
+                },
+            })
+    }
+
+    fn receive(&self) -> Result<Received, MessageReadError> {
+        let frame = self.transport.read_frame()?;
+        Ok(judge_frame(&frame, self.signing.as_ref()))
+    }
+}
+
+/// Applies signing (if any) to a frame that passed the CRC, then decodes it.
+fn judge_frame(frame: &MAVLinkMessageRaw, signing: Option<&Signing>) -> Received {
+    if let Some(signing) = signing {
+        let signed_v2 = match frame {
+            MAVLinkMessageRaw::V2(v2)
+                if v2.incompatibility_flags() & consts::v2::IFLAG_SIGNED != 0 =>
+            {
+                Some(v2)
+            }
+            _ => None,
+        };
+        let (accepted, refusal) = match signed_v2 {
+            // Checks the signature and that the timestamp moved on (replay protection).
+            Some(v2) => (signing.data.verify_signature(v2), Refusal::BadSignature),
+            None => (signing.accept_unsigned, Refusal::Unsigned),
+        };
+        if !accepted {
+            return Received::Refused(Refused {
+                refusal,
+                system_id: frame.system_id(),
+                component_id: frame.component_id(),
+                message_id: frame.message_id(),
+            });
+        }
+    }
+    let header = MavHeader {
+        sequence: frame.sequence(),
+        system_id: frame.system_id(),
+        component_id: frame.component_id(),
+    };
+    match apm::MavMessage::parse(frame.version(), frame.message_id(), frame.payload()) {
+        Ok(message) => Received::Message(header, message),
+        Err(error) => Received::Malformed(error),
+    }
+}
+
+/// The open link: a transport plus the receiver and heartbeat threads.
 ///
 /// Dropping it (or [`MavlinkLink::shutdown`]) stops and joins both threads.
 pub struct MavlinkLink {
-    connection: Arc<Connection>,
+    wire: Arc<Wire>,
     shared: Arc<Shared>,
     header: MavHeader,
     heartbeat_timeout_s: f32,
@@ -446,46 +764,51 @@ pub struct MavlinkLink {
 }
 
 impl MavlinkLink {
-    /// Opens the connection named by `config.url` and starts the receiver and heartbeat
-    /// threads. Our first HEARTBEAT goes out at once, which is what lets a `udpin` autopilot
-    /// learn where to reply.
+    /// Opens the connection named by `config.url`, reads the signing key if one is
+    /// configured, and starts the receiver and heartbeat threads. Our first HEARTBEAT goes
+    /// out at once, which is what lets a `udpin` autopilot learn where to reply.
     ///
     /// # Errors
     /// [`MavlinkError::InvalidConfig`] for a bad config (a bad URL names `url`),
+    /// [`MavlinkError::SigningKey`] for an unusable key file,
     /// [`MavlinkError::Connect`] when the socket or device cannot be opened,
     /// [`MavlinkError::Spawn`] when a thread cannot start.
     pub fn connect(config: &MavlinkConfig) -> Result<Self, MavlinkError> {
         config.validate()?;
-        let read_timeout = Duration::from_secs_f32(config.recv_timeout_s);
-        let connect_error = |source| MavlinkError::Connect {
-            url: config.url.clone(),
-            source,
-        };
-        let address = ConnectionAddress::parse_address(&config.url).map_err(connect_error)?;
-        let (connection, mode) = match address {
-            ConnectionAddress::Udp(udp) => (
-                udp.read_timeout(read_timeout).connect::<apm::MavMessage>(),
-                ReadMode::Udp,
-            ),
-            ConnectionAddress::Serial(serial) => (
-                serial.timeout(read_timeout).connect::<apm::MavMessage>(),
-                ReadMode::Serial,
-            ),
-            // Unreachable after `validate`, unless another crate enables more transports.
-            _ => {
-                return Err(MavlinkError::InvalidConfig {
-                    key: "url",
-                    reason: format!(
-                        "{:?}: only udpin, udpout and serial are supported",
-                        config.url
-                    ),
-                });
+        let signing = match &config.signing_key_file {
+            Some(path) => {
+                let SigningKey(key) = SigningKey::load(path)?;
+                tracing::info!(
+                    key_file = %path.display(),
+                    link_id = config.signing_link_id,
+                    unsigned = if config.accept_unsigned { "accepted" } else { "refused" },
+                    "MAVLink 2 signing on"
+                );
+                Some(Signing {
+                    data: SigningData::from_config(SigningConfig::new(
+                        key,
+                        config.signing_link_id,
+                        true,
+                        config.accept_unsigned,
+                    )),
+                    accept_unsigned: config.accept_unsigned,
+                    key_file: path.clone(),
+                })
             }
+            None => None,
         };
-        let mut connection = connection.map_err(connect_error)?;
-        // Autopilots on old firmware or links still speak MAVLink 1; we send MAVLink 2.
-        connection.set_allow_recv_any_version(true);
-        let connection = Arc::new(connection);
+        let transport =
+            Transport::open(&config.url, Duration::from_secs_f32(config.recv_timeout_s)).map_err(
+                |source| MavlinkError::Connect {
+                    url: config.url.clone(),
+                    source,
+                },
+            )?;
+        let wire = Arc::new(Wire {
+            transport,
+            signing,
+            sequence: Mutex::new(0),
+        });
         let shared = Arc::new(Shared {
             observed: Mutex::new(Observed {
                 last_heartbeat: None,
@@ -496,6 +819,8 @@ impl MavlinkLink {
             }),
             parse_errors: AtomicU64::new(0),
             io_errors: AtomicU64::new(0),
+            rejected_unsigned: AtomicU64::new(0),
+            rejected_bad_signature: AtomicU64::new(0),
             stop: StopSignal::default(),
         });
         let header = MavHeader {
@@ -504,7 +829,7 @@ impl MavlinkLink {
             sequence: 0,
         };
         let mut link = Self {
-            connection,
+            wire,
             shared,
             header,
             heartbeat_timeout_s: config.heartbeat_timeout_s,
@@ -513,11 +838,11 @@ impl MavlinkLink {
             threads: Vec::with_capacity(2),
         };
         // On failure `link` drops here, which stops and joins any thread already started.
-        let (connection, shared) = (Arc::clone(&link.connection), Arc::clone(&link.shared));
-        link.spawn("receiver", move || receive_loop(&connection, &shared, mode))?;
-        let (connection, shared) = (Arc::clone(&link.connection), Arc::clone(&link.shared));
+        let (wire, shared) = (Arc::clone(&link.wire), Arc::clone(&link.shared));
+        link.spawn("receiver", move || receive_loop(&wire, &shared))?;
+        let (wire, shared) = (Arc::clone(&link.wire), Arc::clone(&link.shared));
         link.spawn("heartbeat", move || {
-            heartbeat_loop(&connection, &shared, header);
+            heartbeat_loop(&wire, &shared, header);
         })?;
         Ok(link)
     }
@@ -555,6 +880,8 @@ impl MavlinkLink {
             component_id: observed.component_id,
             parse_errors: self.shared.parse_errors.load(Ordering::Relaxed),
             io_errors: self.shared.io_errors.load(Ordering::Relaxed),
+            rejected_unsigned: self.shared.rejected_unsigned.load(Ordering::Relaxed),
+            rejected_bad_signature: self.shared.rejected_bad_signature.load(Ordering::Relaxed),
         }
     }
 
@@ -707,7 +1034,7 @@ impl MavlinkLink {
     }
 
     fn send(&self, message: &apm::MavMessage) -> Result<(), MavlinkError> {
-        send_message(&self.connection, self.header, message)
+        self.wire.send(self.header, message)
     }
 }
 
@@ -722,27 +1049,8 @@ impl Drop for MavlinkLink {
     }
 }
 
-fn send_message(
-    connection: &Connection,
-    header: MavHeader,
-    message: &apm::MavMessage,
-) -> Result<(), MavlinkError> {
-    let name = message.message_name();
-    match connection.send(&header, message) {
-        Ok(_) => Ok(()),
-        Err(MessageWriteError::Io(source)) => Err(MavlinkError::Io {
-            message: name,
-            source,
-        }),
-        Err(other) => Err(MavlinkError::Encode {
-            message: name,
-            reason: other.to_string(),
-        }),
-    }
-}
-
 /// Our HEARTBEAT: we are an onboard controller, not an autopilot, and we are running.
-fn heartbeat_loop(connection: &Connection, shared: &Shared, header: MavHeader) {
+fn heartbeat_loop(wire: &Wire, shared: &Shared, header: MavHeader) {
     let heartbeat = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
         custom_mode: 0,
         mavtype: apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER,
@@ -753,7 +1061,7 @@ fn heartbeat_loop(connection: &Connection, shared: &Shared, header: MavHeader) {
     });
     loop {
         // No caller to return to: count and log, and try again next period.
-        if let Err(error) = send_message(connection, header, &heartbeat) {
+        if let Err(error) = wire.send(header, &heartbeat) {
             shared.io_errors.fetch_add(1, Ordering::Relaxed);
             tracing::warn!("{error}");
         }
@@ -763,26 +1071,33 @@ fn heartbeat_loop(connection: &Connection, shared: &Shared, header: MavHeader) {
     }
 }
 
-/// Reads frames until stopped. Malformed frames are skipped and counted; I/O errors are
-/// counted, logged and followed by a growing pause, so a dead link never becomes a busy loop.
-fn receive_loop(connection: &Connection, shared: &Shared, mode: ReadMode) {
+/// Reads frames until stopped. Malformed frames are skipped and counted, frames that signing
+/// refuses are counted (and the first of each kind logged); I/O errors are counted, logged
+/// and followed by a growing pause, so a dead link never becomes a busy loop.
+fn receive_loop(wire: &Wire, shared: &Shared) {
     let mut backoff = BACKOFF_INITIAL;
+    let malformed = |error: &ParserError| {
+        shared.parse_errors.fetch_add(1, Ordering::Relaxed);
+        tracing::debug!("skipped a malformed MAVLink frame: {error}");
+    };
     while !shared.stop.is_stopped() {
-        let received = match mode {
-            ReadMode::Udp => connection.recv(),
-            ReadMode::Serial => connection.try_recv(),
-        };
-        match received {
-            Ok((header, message)) => {
+        match wire.receive() {
+            Ok(received) => {
                 backoff = BACKOFF_INITIAL;
-                if let apm::MavMessage::HEARTBEAT(heartbeat) = message {
-                    shared.observe_heartbeat(header, &heartbeat);
+                match received {
+                    Received::Message(header, apm::MavMessage::HEARTBEAT(heartbeat)) => {
+                        shared.observe_heartbeat(header, &heartbeat);
+                    }
+                    Received::Message(..) => {}
+                    Received::Malformed(error) => malformed(&error),
+                    Received::Refused(refused) => {
+                        if let Some(signing) = &wire.signing {
+                            shared.refuse(&refused, &signing.key_file);
+                        }
+                    }
                 }
             }
-            Err(MessageReadError::Parse(error)) => {
-                shared.parse_errors.fetch_add(1, Ordering::Relaxed);
-                tracing::debug!("skipped a malformed MAVLink frame: {error}");
-            }
+            Err(MessageReadError::Parse(error)) => malformed(&error),
             // The read timeout: nothing arrived; a chance to notice `stop`.
             Err(MessageReadError::Io(error))
                 if matches!(
@@ -791,7 +1106,8 @@ fn receive_loop(connection: &Connection, shared: &Shared, mode: ReadMode) {
                 ) => {}
             // An empty datagram reads as end of stream; on UDP it is just a malformed packet.
             Err(MessageReadError::Io(error))
-                if mode == ReadMode::Udp && error.kind() == io::ErrorKind::UnexpectedEof =>
+                if matches!(wire.transport, Transport::Udp(_))
+                    && error.kind() == io::ErrorKind::UnexpectedEof =>
             {
                 shared.parse_errors.fetch_add(1, Ordering::Relaxed);
             }
@@ -870,4 +1186,182 @@ pub fn obstacle_sectors(
         increment_deg,
         -hfov_rad.to_degrees() / 2.0 + increment_deg / 2.0,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::MAVLinkV1MessageRaw;
+
+    const KEY: [u8; 32] = [0x5a; 32];
+    const OTHER_KEY: [u8; 32] = [0xa5; 32];
+
+    fn signing(accept_unsigned: bool) -> Signing {
+        Signing {
+            data: SigningData::from_config(SigningConfig::new(KEY, 0, true, accept_unsigned)),
+            accept_unsigned,
+            key_file: PathBuf::from("/etc/asternav/mavlink-signing.key"),
+        }
+    }
+
+    /// A peer's signer with its own link id and timestamps.
+    fn signer(key: [u8; 32]) -> SigningData {
+        SigningData::from_config(SigningConfig::new(key, 3, true, false))
+    }
+
+    fn heartbeat() -> apm::MavMessage {
+        apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            custom_mode: 4,
+            ..apm::HEARTBEAT_DATA::DEFAULT
+        })
+    }
+
+    const PEER: MavHeader = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 7,
+    };
+
+    fn v2_frame(signer: Option<&SigningData>) -> MAVLinkMessageRaw {
+        let mut frame = MAVLinkV2MessageRaw::new();
+        match signer {
+            Some(signer) => {
+                frame.serialize_message_for_signing(PEER, &heartbeat());
+                signer.sign_message(&mut frame);
+            }
+            None => frame.serialize_message(PEER, &heartbeat()),
+        }
+        MAVLinkMessageRaw::V2(frame)
+    }
+
+    fn v1_frame() -> MAVLinkMessageRaw {
+        let mut frame = MAVLinkV1MessageRaw::new();
+        frame.serialize_message(PEER, &heartbeat());
+        MAVLinkMessageRaw::V1(frame)
+    }
+
+    fn verdict(received: Received) -> Result<(MavHeader, apm::MavMessage), Refusal> {
+        match received {
+            Received::Message(header, message) => Ok((header, message)),
+            Received::Refused(refused) => {
+                assert_eq!((refused.system_id, refused.component_id), (1, 1));
+                assert_eq!(refused.message_id, 0, "HEARTBEAT");
+                Err(refused.refusal)
+            }
+            Received::Malformed(error) => panic!("malformed: {error}"),
+        }
+    }
+
+    #[test]
+    fn a_signed_link_hears_only_frames_signed_with_its_key_and_each_only_once() {
+        let signing = signing(false);
+        let peer = signer(KEY);
+        let first = v2_frame(Some(&peer));
+        let (header, message) = verdict(judge_frame(&first, Some(&signing))).unwrap();
+        assert_eq!(header, PEER);
+        assert_eq!(message, heartbeat());
+        // The same bytes again are a replay: the timestamp did not move on.
+        assert_eq!(
+            verdict(judge_frame(&first, Some(&signing))).unwrap_err(),
+            Refusal::BadSignature
+        );
+        assert!(verdict(judge_frame(&v2_frame(Some(&peer)), Some(&signing))).is_ok());
+        let wrong = v2_frame(Some(&signer(OTHER_KEY)));
+        assert_eq!(
+            verdict(judge_frame(&wrong, Some(&signing))).unwrap_err(),
+            Refusal::BadSignature
+        );
+        for unsigned in [v2_frame(None), v1_frame()] {
+            assert_eq!(
+                verdict(judge_frame(&unsigned, Some(&signing))).unwrap_err(),
+                Refusal::Unsigned
+            );
+        }
+    }
+
+    #[test]
+    fn accept_unsigned_lets_unsigned_frames_in_but_never_bad_signatures() {
+        let signing = signing(true);
+        for unsigned in [v2_frame(None), v1_frame()] {
+            assert!(verdict(judge_frame(&unsigned, Some(&signing))).is_ok());
+        }
+        let wrong = v2_frame(Some(&signer(OTHER_KEY)));
+        assert_eq!(
+            verdict(judge_frame(&wrong, Some(&signing))).unwrap_err(),
+            Refusal::BadSignature
+        );
+    }
+
+    #[test]
+    fn an_unsigned_link_hears_everything() {
+        for frame in [
+            v2_frame(None),
+            v1_frame(),
+            v2_frame(Some(&signer(OTHER_KEY))),
+        ] {
+            assert_eq!(verdict(judge_frame(&frame, None)).unwrap().1, heartbeat());
+        }
+    }
+
+    #[test]
+    fn our_frames_carry_a_signature_that_the_key_checks() {
+        let ours = signing(false);
+        let mut frame = MAVLinkV2MessageRaw::new();
+        frame.serialize_message_for_signing(PEER, &heartbeat());
+        ours.data.sign_message(&mut frame);
+        assert_eq!(frame.signature_link_id(), 0);
+        let peer = |key| SigningData::from_config(SigningConfig::new(key, 9, true, false));
+        assert!(peer(KEY).verify_signature(&frame));
+        assert!(!peer(OTHER_KEY).verify_signature(&frame));
+    }
+
+    #[test]
+    fn key_files_hold_32_raw_bytes_or_64_hex_digits() {
+        let raw: Vec<u8> = (0..32).map(|i| i * 7 + 200).map(|b: u32| b as u8).collect();
+        assert_eq!(
+            SigningKey::from_file_contents(&raw).unwrap().0.to_vec(),
+            raw
+        );
+        let hex: String = raw.iter().map(|b| format!("{b:02X}")).collect();
+        for text in [hex.clone(), hex.to_lowercase(), format!("  {hex}\n")] {
+            assert_eq!(
+                SigningKey::from_file_contents(text.as_bytes())
+                    .unwrap()
+                    .0
+                    .to_vec(),
+                raw
+            );
+        }
+        // MAVProxy's `signing setup PASSPHRASE` key is SHA-256 of the passphrase; `sha256sum`
+        // prints it as 64 hex digits, which is the file format.
+        let expected: [u8; 32] =
+            <sha2::Sha256 as sha2::Digest>::digest(b"secret passphrase").into();
+        // (`printf %s "secret passphrase" | sha256sum`)
+        let sha256sum = "b6a2b12beb4179538bfb42423cce2e98ccdebcc684145ba977f2f80630eb278e  -\n";
+        let printed = sha256sum.split_whitespace().next().unwrap();
+        let from_text = SigningKey::from_file_contents(printed.as_bytes()).unwrap();
+        assert_eq!(from_text.0, expected);
+    }
+
+    #[test]
+    fn bad_key_files_are_refused_without_quoting_them() {
+        let half: String = "c0ffee".repeat(6)[..32].to_owned();
+        let cases: [(&[u8], &str); 6] = [
+            (b"", "found 0 bytes"),
+            (&[1; 31], "found 31 bytes"),
+            (&[1; 33], "found 33 bytes"),
+            (half.as_bytes(), "half a key"),
+            (&[b'g'; 64], "not all are hexadecimal"),
+            (&[0; 32], "all zeros"),
+        ];
+        for (contents, expected) in cases {
+            let err = SigningKey::from_file_contents(contents).unwrap_err();
+            assert!(err.contains(expected), "{contents:?}: {err}");
+            assert!(!err.contains("c0ffee") && !err.contains("ggg"), "{err}");
+        }
+        let zeros_in_hex = "0".repeat(64);
+        let err = SigningKey::from_file_contents(zeros_in_hex.as_bytes()).unwrap_err();
+        assert!(err.contains("all zeros"), "{err}");
+        assert_eq!(format!("{:?}", SigningKey(KEY)), "SigningKey(..)");
+    }
 }

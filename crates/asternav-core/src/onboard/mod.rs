@@ -7,6 +7,7 @@
 //!   control tick and the perception fail-safe.
 //! - [`mavlink_link`] owns the flight-controller link: heartbeats, autopilot state,
 //!   velocity setpoints and OBSTACLE_DISTANCE.
+//! - [`secrets`] owns the rules for secret files (signing key, TLS private key).
 //! - [`telemetry`] owns the Zenoh session and the publisher thread; [`wire`] the binary
 //!   layouts on Zenoh; [`stats`] the latency windows and the stats report.
 //!
@@ -18,6 +19,7 @@ pub mod config;
 pub mod inference;
 pub mod mavlink_link;
 pub mod pipeline;
+pub mod secrets;
 pub mod stats;
 pub mod telemetry;
 pub mod wire;

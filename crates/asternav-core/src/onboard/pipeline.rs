@@ -216,7 +216,7 @@ impl Runtime {
         let wants_zenoh =
             config.telemetry.enabled || matches!(config.camera.source, CameraSource::Zenoh(_));
         let session = if wants_zenoh {
-            match telemetry::open_session(&config.telemetry.listen, &config.telemetry.connect) {
+            match telemetry::open_session(&config.telemetry) {
                 Ok(session) => Some(session),
                 Err(reason) if matches!(config.camera.source, CameraSource::Zenoh(_)) => {
                     return Err(StartError::Zenoh(reason));

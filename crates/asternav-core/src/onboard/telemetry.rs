@@ -1,12 +1,14 @@
-//! Zenoh telemetry: the session (TCP only, no multicast scouting) and a publisher thread
+//! Zenoh telemetry: the session (TCP or TLS, no scouting) and a publisher thread
 //! that sends `<prefix>/depth` (`ANDP`), `/cmd`, `/state` and `/stats` (JSON; every layout
 //! is in `docs/telemetry.md`).
 //!
 //! The loop's stages write the newest value of each topic into a triple buffer and go on;
 //! only the publisher thread touches Zenoh, with congestion control set to drop. So a slow
 //! network, a missing router or a flood of subscribers never blocks or slows the control
-//! loop. The runtime declares no subscriber for commands: it accepts nothing from the network
-//! except camera frames, and only when `--camera zenoh:KEY` asks for them.
+//! loop. The runtime declares no subscriber for commands and no queryable (the admin space is
+//! off too): it accepts nothing from the network except camera frames, and only on the one
+//! key that `--camera zenoh:KEY` names. With the `tls` build, endpoints may be `tls/`, with
+//! the certificate files of `[telemetry]`.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -26,29 +28,69 @@ use crate::depth::DepthMap;
 
 const SESSION_OPEN_LIMIT: Duration = Duration::from_secs(10);
 
-/// Opens a peer session that listens on and connects to the given TCP endpoints, with
-/// multicast and gossip scouting off. A peer that is not there is retried in the
-/// background; a listen port already taken is an error.
-pub fn open_session(listen: &[String], connect: &[String]) -> Result<Arc<zenoh::Session>, String> {
-    let mut config = zenoh::Config::default();
-    let json =
+/// The Zenoh configuration of the runtime's session, as `(path, JSON value)` pairs: peer
+/// mode on the configured endpoints, multicast and gossip scouting off, the admin space off
+/// (it would be a queryable), and the TLS files when TLS is configured. The TLS entries are
+/// file paths; Zenoh reads the files itself.
+fn session_entries(config: &TelemetryConfig) -> Vec<(&'static str, String)> {
+    let endpoints =
         |values: &[String]| serde_json::to_string(values).unwrap_or_else(|_| "[]".to_owned());
-    let entries = [
+    let mut entries = vec![
         ("mode", "\"peer\"".to_owned()),
-        ("listen/endpoints", json(listen)),
-        ("connect/endpoints", json(connect)),
+        ("listen/endpoints", endpoints(&config.listen)),
+        ("connect/endpoints", endpoints(&config.connect)),
         ("scouting/multicast/enabled", "false".to_owned()),
         ("scouting/gossip/enabled", "false".to_owned()),
+        ("adminspace/enabled", "false".to_owned()),
     ];
-    for (key, value) in entries {
-        config
+    let mut files = vec![
+        (
+            "transport/link/tls/root_ca_certificate",
+            &config.tls_root_ca_certificate,
+        ),
+        (
+            "transport/link/tls/listen_certificate",
+            &config.tls_certificate,
+        ),
+        (
+            "transport/link/tls/listen_private_key",
+            &config.tls_private_key,
+        ),
+    ];
+    if config.tls_mutual {
+        entries.push(("transport/link/tls/enable_mtls", "true".to_owned()));
+        files.push((
+            "transport/link/tls/connect_certificate",
+            &config.tls_certificate,
+        ));
+        files.push((
+            "transport/link/tls/connect_private_key",
+            &config.tls_private_key,
+        ));
+    }
+    for (key, path) in files {
+        if let Some(path) = path {
+            let value = serde_json::to_string(&path.to_string_lossy()).unwrap_or_default();
+            entries.push((key, value));
+        }
+    }
+    entries
+}
+
+/// Opens a peer session configured by [`session_entries`]. A peer that is not there is
+/// retried in the background; a listen port already taken is an error.
+pub fn open_session(config: &TelemetryConfig) -> Result<Arc<zenoh::Session>, String> {
+    let mut zenoh_config = zenoh::Config::default();
+    for (key, value) in session_entries(config) {
+        zenoh_config
             .insert_json5(key, &value)
             .map_err(|e| format!("Zenoh config {key} = {value}: {e}"))?;
     }
+    let (listen, connect) = (&config.listen, &config.connect);
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         // The receiver is gone only after the time limit; the result no longer matters.
-        let _ = tx.send(zenoh::open(config).wait().map_err(|e| e.to_string()));
+        let _ = tx.send(zenoh::open(zenoh_config).wait().map_err(|e| e.to_string()));
     });
     match rx.recv_timeout(SESSION_OPEN_LIMIT) {
         Ok(Ok(session)) => Ok(Arc::new(session)),
@@ -277,5 +319,76 @@ pub fn run_publisher(
             );
         }
         std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+    use std::path::PathBuf;
+
+    fn entries(config: &TelemetryConfig) -> BTreeMap<&'static str, String> {
+        session_entries(config).into_iter().collect()
+    }
+
+    #[test]
+    fn the_session_is_peer_only_without_scouting_or_admin_space() {
+        let plain = entries(&TelemetryConfig::default());
+        assert_eq!(plain["listen/endpoints"], r#"["tcp/127.0.0.1:7447"]"#);
+        assert_eq!(plain["connect/endpoints"], "[]");
+        for key in [
+            "scouting/multicast/enabled",
+            "scouting/gossip/enabled",
+            "adminspace/enabled",
+        ] {
+            assert_eq!(plain[key], "false", "{key}");
+        }
+        assert!(plain.keys().all(|key| !key.starts_with("transport/")));
+    }
+
+    #[test]
+    fn tls_passes_paths_and_mutual_tls_shows_our_certificate_when_connecting() {
+        let config = TelemetryConfig {
+            listen: vec!["tls/0.0.0.0:7447".to_owned()],
+            tls_root_ca_certificate: Some(PathBuf::from("/etc/asternav/ca.pem")),
+            tls_certificate: Some(PathBuf::from("/etc/asternav/drone.pem")),
+            tls_private_key: Some(PathBuf::from("/run/credentials/x/drone.key")),
+            ..TelemetryConfig::default()
+        };
+        let tls = "transport/link/tls/";
+        let one_way = entries(&config);
+        assert_eq!(
+            one_way[format!("{tls}root_ca_certificate").as_str()],
+            r#""/etc/asternav/ca.pem""#
+        );
+        assert_eq!(
+            one_way[format!("{tls}listen_certificate").as_str()],
+            r#""/etc/asternav/drone.pem""#
+        );
+        assert_eq!(
+            one_way[format!("{tls}listen_private_key").as_str()],
+            r#""/run/credentials/x/drone.key""#
+        );
+        for key in ["enable_mtls", "connect_certificate", "connect_private_key"] {
+            assert!(
+                !one_way.contains_key(format!("{tls}{key}").as_str()),
+                "{key}"
+            );
+        }
+        let mutual = entries(&TelemetryConfig {
+            tls_mutual: true,
+            ..config
+        });
+        assert_eq!(mutual[format!("{tls}enable_mtls").as_str()], "true");
+        assert_eq!(
+            mutual[format!("{tls}connect_private_key").as_str()],
+            r#""/run/credentials/x/drone.key""#
+        );
+        // Every value is valid in Zenoh's own schema.
+        let mut zenoh_config = zenoh::Config::default();
+        for (key, value) in &mutual {
+            zenoh_config.insert_json5(key, value).unwrap();
+        }
     }
 }
