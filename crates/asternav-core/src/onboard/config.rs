@@ -794,15 +794,6 @@ mod tests {
             ),
             (
                 TelemetryConfig {
-                    listen: vec!["tcp/127.0.0.1:7447".to_owned()],
-                    connect: Vec::new(),
-                    ..full.clone()
-                },
-                "telemetry.listen",
-                "unencrypted",
-            ),
-            (
-                TelemetryConfig {
                     tls_private_key: Some(dir.path().join("missing.key")),
                     ..full.clone()
                 },
@@ -830,6 +821,20 @@ mod tests {
             .to_string();
         assert!(
             err.contains("telemetry.tls_private_key") && err.contains("mode 640"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn tls_files_without_a_tls_endpoint_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let files = tls_files(dir.path(), 0o600);
+        let err = tls_config(&files, "tcp/127.0.0.1:7447", &["tcp/router:7447"])
+            .validate_transport()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("telemetry.listen") && err.contains("unencrypted"),
             "{err}"
         );
     }
