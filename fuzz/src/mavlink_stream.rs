@@ -1,6 +1,6 @@
 //! `mavlink_stream`: incoming MAVLink bytes through the receive path of
-//! `onboard::mavlink_link`: mavlink's `MavlinkReader` reading any version with no signing
-//! (what `connection.recv()` runs for the link, which allows any version), then
+//! `onboard::mavlink_link`: mavlink's `MavlinkReader` reading raw frames of any version (what
+//! the link's transports run), `Received::decode` (the link without signing), then
 //! `LinkTracker::handle_read`, the step the receiver thread applies to every read.
 //!
 //! The input is a few settings (UDP or serial, the configured target ids, the heartbeat
@@ -17,7 +17,9 @@ use std::collections::VecDeque;
 use std::io::{self, Read};
 use std::time::{Duration, Instant};
 
-use asternav_core::onboard::mavlink_link::{LinkState, LinkTracker, ReadMode, ReadOutcome};
+use asternav_core::onboard::mavlink_link::{
+    LinkState, LinkTracker, ReadMode, ReadOutcome, Received,
+};
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
 use mavlink::{MavlinkReader, Message, calculate_crc};
@@ -180,7 +182,9 @@ pub fn run(data: &[u8]) {
     let start = Instant::now();
     let mut learned: Option<(u8, u8)> = None;
     for reads in 1..=MAX_READS {
-        let read = reader.read_any_message::<MavMessage>();
+        let read = reader
+            .read_any_raw_message::<MavMessage>()
+            .map(|frame| Received::decode(&frame));
         let source = reader.get_ref();
         let now = start + source.elapsed;
         let at_end = source.arrivals.is_empty()

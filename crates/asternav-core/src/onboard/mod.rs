@@ -8,6 +8,7 @@
 //!   control tick and the perception fail-safe.
 //! - [`mavlink_link`] owns the flight-controller link: heartbeats, autopilot state,
 //!   velocity setpoints and OBSTACLE_DISTANCE.
+//! - [`secrets`] owns the rules for secret files (signing key, TLS private key).
 //! - [`telemetry`] owns the Zenoh session and the publisher thread; [`stats`] the latency
 //!   windows and the stats report.
 //!
@@ -29,6 +30,7 @@ pub mod mavlink_link;
 pub mod perception;
 #[cfg(feature = "onboard")]
 pub mod pipeline;
+pub mod secrets;
 #[cfg(feature = "onboard")]
 pub mod stats;
 #[cfg(feature = "onboard")]
