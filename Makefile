@@ -21,7 +21,7 @@ FLIGHT_RUNS ?= 5
 ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
 
 .PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly flight \
-	flight-table dataset bench bench-onboard model fig8 test test-rust test-python lint
+	flight-table dataset bench bench-onboard soak model fig8 test test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -81,6 +81,12 @@ bench-onboard: onboard-release ## frame-to-setpoint latency, loop overhead and s
 	$(BIN)/python py/bench/onboard_latency.py --binary $(ONBOARD_RELEASE) --seconds 30 --out $(OUT)/bench/onboard
 	$(BIN)/python py/bench/onboard_latency.py --binary $(ONBOARD_RELEASE) --seconds 30 --camera-rate-hz 200 \
 		--out $(OUT)/bench/onboard-saturated
+
+SOAK_MINUTES ?= 30
+
+soak: onboard ## SOAK_MINUTES (30) of SITL flight with the runtime in the loop: RSS, missed ticks, p99 over time; out/soak
+	ASTERNAV_SIM=$(SIM) nice -n 10 $(BIN)/asternav eval soak --minutes $(SOAK_MINUTES) \
+		--json $(OUT)/soak/soak.json --report $(OUT)/soak/soak.md
 
 model: install ## train, export and evaluate the lite model from scratch (about an hour on 2 cores)
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded

@@ -228,6 +228,28 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_soak(args: argparse.Namespace) -> int:
+    from asternav import soak
+
+    options = soak.SoakOptions(
+        minutes=args.minutes,
+        seed=args.seed,
+        backend=args.backend,
+        config=args.config,
+        window_s=args.window,
+        binary=args.binary,
+        progress=not args.quiet,
+    )
+    result = soak.run(options, args.json, args.report)
+    print(
+        f"soak {result['minutes']:.1f} min: RSS {result['rss_start_mb']:.1f} -> "
+        f"{result['rss_end_mb']:.1f} MB (peak {result['rss_max_mb']:.1f}), missed ticks "
+        f"{result['missed_tick_pct']:.3f} %, p99 {result['p99_latency_ms']:.1f} ms, "
+        f"{result['setpoints']} setpoints, log {result['log_bytes']} bytes"
+    )
+    return 0
+
+
 def _eval_flight(args: argparse.Namespace) -> int:
     from asternav import flight
 
@@ -242,6 +264,7 @@ def _eval_flight(args: argparse.Namespace) -> int:
         max_time_s=args.max_time,
         binary=args.binary,
         progress=not args.quiet,
+        faults=args.fault,
     )
     result = flight.run(options, args.json, args.report)
     for name, scene in result["scenes"].items():
@@ -495,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluator.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluator.set_defaults(run=_eval)
-    evaluations = evaluator.add_subparsers(dest="evaluation", metavar="{flight}")
+    evaluations = evaluator.add_subparsers(dest="evaluation", metavar="{flight,soak}")
     flights = evaluations.add_parser(
         "flight",
         help="closed-loop flights in the simulator: Table I (needs `make sim`)",
@@ -517,6 +540,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="a preset's layout and flight i's noise, drift, gusts and start (seed + i)",
     )
     flights.add_argument("--sitl", action="store_true", help="software in the loop")
+    flights.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        help="with --sitl, a fault KIND[:PARAM]@START[+DURATION] in every flight; repeatable "
+        "(see asternav-sim flight --help)",
+    )
     flights.add_argument("--backend", choices=["asternet", "dog"], default=None)
     flights.add_argument("--model", type=Path, default=None, help="AsterNet ONNX model")
     flights.add_argument(
@@ -530,6 +560,28 @@ def build_parser() -> argparse.ArgumentParser:
     flights.add_argument("--report", type=Path, default=None, help="report folder to write")
     flights.add_argument("--quiet", action="store_true", help="no progress bar")
     flights.set_defaults(run=_eval_flight)
+    soak = evaluations.add_parser(
+        "soak",
+        help="minutes of software-in-the-loop flight: memory, missed ticks, p99 over time",
+        description="Flies the four preset scenes in turn with the unmodified asternav-onboard "
+        "in the loop for --minutes, sampling its resident memory and stats, and writes the "
+        "soak's figures (rss_start_mb, rss_end_mb, missed_tick_pct, p99_latency_ms, the p99 "
+        "per window, log volume, setpoints).",
+    )
+    soak.add_argument("--minutes", type=_positive_float, required=True, help="how long to fly")
+    soak.add_argument("--json", type=Path, default=None, help="figures JSON to write")
+    soak.add_argument("--report", type=Path, default=None, help="Markdown report to write")
+    soak.add_argument("--seed", type=_non_negative_int, default=0, help="layouts and flights")
+    soak.add_argument("--backend", choices=["asternet", "dog"], default=None)
+    soak.add_argument(
+        "--config", type=Path, default=None, help="asternav-onboard config to fly (TOML)"
+    )
+    soak.add_argument(
+        "--window", type=_positive_float, default=60.0, help="window for p99 over time, s (60)"
+    )
+    soak.add_argument("--binary", type=Path, default=None, help="the asternav-sim binary")
+    soak.add_argument("--quiet", action="store_true", help="no progress bar")
+    soak.set_defaults(run=_eval_soak)
 
     compare = commands.add_parser(
         "compare", help="table and bar chart of several `asternav eval --json` results"

@@ -70,6 +70,8 @@ class FlightOptions:
     max_time_s: float | None = None
     binary: Path | None = None
     progress: bool = True
+    #: ``KIND[:PARAM]@START[+DURATION]`` faults for software-in-the-loop flights.
+    faults: Sequence[str] = ()
 
 
 def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
@@ -82,6 +84,8 @@ def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
         command += ["--scene", scene]
     if options.sitl:
         command.append("--sitl")
+    for fault in options.faults:
+        command += ["--fault", fault]
     for flag, value in (
         ("--backend", options.backend),
         ("--model", options.model),

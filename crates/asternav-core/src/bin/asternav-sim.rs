@@ -2,12 +2,18 @@
 //! unmodified `asternav-onboard` in the loop, and the preset scenes as files.
 //!
 //! `asternav eval flight` drives this binary and draws its report; the JSON it writes is the
-//! record of every flight.
+//! record of every flight. In software in the loop, `--fault` injects faults into every flight
+//! and each flight's record carries what the simulated peers saw (`sitl`); the report then
+//! ends with the runtime's memory, stats and log over the session (`sitl_session`), which
+//! `asternav eval soak` reads. `--duration` flies the scenes in turn until a wall-clock budget
+//! is spent.
 
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -15,10 +21,12 @@ use serde::Serialize;
 
 use asternav_core::onboard::config::{Backend, OnboardConfig};
 use asternav_core::onboard::pipeline::load_bank;
+use asternav_core::onboard::telemetry::open_session;
+use asternav_core::sim::faults::Fault;
 use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
 use asternav_core::sim::inprocess::InProcessPilot;
 use asternav_core::sim::render::{RenderOptions, Renderer};
-use asternav_core::sim::sitl::{SitlOptions, SitlPilot};
+use asternav_core::sim::sitl::{SitlFlightLog, SitlOptions, SitlPilot, SitlSessionLog};
 use asternav_core::sim::{PRESET_NAMES, Scene, TraversabilityParams, preset, traversability};
 
 #[derive(Parser)]
@@ -43,6 +51,20 @@ enum Commands {
         #[arg(long)]
         out: PathBuf,
     },
+    /// A Zenoh subscriber peer that counts what it receives (the `zenoh-peer-gone` fault's
+    /// peer, killed by the simulator).
+    #[command(hide = true)]
+    Peer {
+        /// The endpoint to connect to.
+        #[arg(long)]
+        connect: String,
+        /// The key expression to subscribe to.
+        #[arg(long)]
+        key: String,
+        /// Where the running count of samples is kept.
+        #[arg(long)]
+        count_file: PathBuf,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -59,6 +81,10 @@ struct FlightArgs {
     /// Flights per scene.
     #[arg(long, default_value_t = 30)]
     runs: u32,
+    /// Instead of --runs: fly the scenes in turn, one flight each, until this much wall time
+    /// has passed, s (the flight under way then finishes).
+    #[arg(long)]
+    duration: Option<f64>,
     /// Seed: a preset's layout, and flight i's noise, drift, gusts and start offset (seed + i).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -90,6 +116,15 @@ struct FlightArgs {
     /// Folder for the runtime's log and config in --sitl (default: the system temp folder).
     #[arg(long)]
     log_dir: Option<PathBuf>,
+    /// A fault injected into every --sitl flight, KIND[:PARAM]@START[+DURATION] in seconds of
+    /// flight time: camera-freeze, camera-disconnect, nan-frames, constant-frames[:V],
+    /// mavlink-loss:P, autopilot-reboot, zenoh-flood[:RATE], zenoh-peer-gone, sigterm.
+    /// Repeatable.
+    #[arg(long = "fault")]
+    faults: Vec<Fault>,
+    /// How often the runtime's resident memory is sampled in --sitl, s.
+    #[arg(long, default_value_t = 2.0)]
+    monitor_period: f64,
 }
 
 #[derive(Serialize)]
@@ -103,7 +138,16 @@ struct SceneReport {
     success_rate: f64,
     failures: BTreeMap<String, u32>,
     scene: Scene,
-    flights: Vec<FlightRecord>,
+    flights: Vec<Flown>,
+}
+
+/// One flight's record, with what the simulated peers saw in software in the loop.
+#[derive(Serialize)]
+struct Flown {
+    #[serde(flatten)]
+    record: FlightRecord,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sitl: Option<SitlFlightLog>,
 }
 
 #[derive(Serialize)]
@@ -116,7 +160,26 @@ struct Report {
     simulated_s: f64,
     wall_s: f64,
     real_time_factor: f64,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    faults: Vec<Fault>,
     scenes: Vec<SceneReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sitl_session: Option<SitlSessionLog>,
+}
+
+/// The pilot a run flies with.
+enum Pilots {
+    Sitl(Box<SitlPilot>),
+    InProcess(Box<InProcessPilot>),
+}
+
+impl Pilots {
+    fn pilot(&mut self) -> &mut dyn Pilot {
+        match self {
+            Self::Sitl(pilot) => pilot.as_mut(),
+            Self::InProcess(pilot) => pilot.as_mut(),
+        }
+    }
 }
 
 fn scenes(names: &[String], seed: u64) -> Result<Vec<(String, Scene)>> {
@@ -181,6 +244,14 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
     if args.runs == 0 {
         bail!("--runs must be at least 1");
     }
+    if let Some(duration) = args.duration
+        && !(duration.is_finite() && duration > 0.0)
+    {
+        bail!("--duration must be a positive number of seconds, got {duration}");
+    }
+    if !args.faults.is_empty() && !args.sitl {
+        bail!("--fault needs --sitl: faults are injected around the real runtime");
+    }
     let config = runtime_config(args)?;
     let mut params = FlightParams::default();
     if let Some(max_time) = args.max_time {
@@ -193,7 +264,7 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
         "the simulator renders from the bank's optics spec, and this bank (a capture?) has none",
     )?;
     let mut renderer = Renderer::new(&spec, RenderOptions::default())?;
-    let mut pilot: Box<dyn Pilot> = if args.sitl {
+    let mut pilot = if args.sitl {
         let log_dir = args.log_dir.clone().unwrap_or_else(std::env::temp_dir);
         std::fs::create_dir_all(&log_dir)
             .with_context(|| format!("creating {}", log_dir.display()))?;
@@ -201,57 +272,95 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
             onboard_binary: onboard_binary(args)?,
             startup_timeout_s: 60.0,
             log_path: log_dir.join(format!("asternav-sitl-{}.log", std::process::id())),
+            faults: args.faults.clone(),
+            fault_seed: args.seed,
+            peer_program: std::env::current_exe().ok(),
+            monitor_period_s: args.monitor_period,
         };
-        Box::new(SitlPilot::start(&config, renderer.size_px(), &options)?)
+        Pilots::Sitl(Box::new(SitlPilot::start(
+            &config,
+            renderer.size_px(),
+            &options,
+        )?))
     } else {
-        Box::new(InProcessPilot::open(&config, &bank)?)
+        Pilots::InProcess(Box::new(InProcessPilot::open(&config, &bank)?))
     };
     let started = Instant::now();
     let mut simulated_s = 0.0;
     let mut reports = Vec::new();
-    let stdout = std::io::stdout();
     for (source, scene) in scenes {
         let measured = traversability(&scene, &TraversabilityParams::default())?;
-        let mut report = SceneReport {
+        reports.push(SceneReport {
             name: scene.name.clone(),
             source,
             traversability: measured.value,
             ambient_lux: scene.ambient_lux,
-            runs: args.runs,
+            runs: 0,
             successes: 0,
             success_rate: 0.0,
             failures: BTreeMap::new(),
-            scene: scene.clone(),
+            scene,
             flights: Vec::new(),
-        };
-        for run in 0..args.runs {
-            let seed = args.seed.wrapping_add(u64::from(run));
-            let record = fly(&scene, &mut renderer, pilot.as_mut(), &params, seed)
-                .with_context(|| format!("{}: flight {run} (seed {seed})", scene.name))?;
-            simulated_s += record.duration_s;
-            if record.outcome.is_success() {
-                report.successes += 1;
-            } else {
-                *report.failures.entry(record.outcome.reason()).or_default() += 1;
-            }
-            if args.progress {
-                let line = serde_json::json!({
-                    "scene": scene.name,
-                    "run": run,
-                    "seed": seed,
-                    "outcome": record.outcome.reason(),
-                    "duration_s": record.duration_s,
-                });
-                let mut out = stdout.lock();
-                writeln!(out, "{line}")?;
-                out.flush()?;
-            }
-            report.flights.push(record);
-        }
-        report.success_rate = f64::from(report.successes) / f64::from(report.runs);
-        reports.push(report);
+        });
     }
-    drop(pilot);
+    // Either every scene's runs in turn, or one flight per scene per round until the budget
+    // is spent.
+    let budget = args.duration.map(Duration::from_secs_f64);
+    let mut round: u32 = 0;
+    'rounds: loop {
+        for index in 0..reports.len() {
+            let runs = if budget.is_some() { 1 } else { args.runs };
+            for run in 0..runs {
+                if budget.is_some_and(|budget| started.elapsed() >= budget) {
+                    break 'rounds;
+                }
+                let run = round + run;
+                let report = &mut reports[index];
+                let seed = args.seed.wrapping_add(u64::from(run));
+                let record = fly(&report.scene, &mut renderer, pilot.pilot(), &params, seed)
+                    .with_context(|| format!("{}: flight {run} (seed {seed})", report.name))?;
+                let sitl =
+                    match &mut pilot {
+                        Pilots::Sitl(sitl) => Some(sitl.take_flight_log().with_context(|| {
+                            format!("{}: flight {run} (seed {seed})", report.name)
+                        })?),
+                        Pilots::InProcess(_) => None,
+                    };
+                simulated_s += record.duration_s;
+                report.runs += 1;
+                if record.outcome.is_success() {
+                    report.successes += 1;
+                } else {
+                    *report.failures.entry(record.outcome.reason()).or_default() += 1;
+                }
+                if args.progress {
+                    let line = serde_json::json!({
+                        "scene": report.name,
+                        "run": run,
+                        "seed": seed,
+                        "outcome": record.outcome.reason(),
+                        "duration_s": record.duration_s,
+                        "wall_s": started.elapsed().as_secs_f64(),
+                    });
+                    let mut out = std::io::stdout().lock();
+                    writeln!(out, "{line}")?;
+                    out.flush()?;
+                }
+                report.flights.push(Flown { record, sitl });
+            }
+        }
+        round += 1;
+        if budget.is_none() {
+            break;
+        }
+    }
+    for report in &mut reports {
+        report.success_rate = f64::from(report.successes) / f64::from(report.runs.max(1));
+    }
+    let sitl_session = match pilot {
+        Pilots::Sitl(sitl) => Some(sitl.finish()?),
+        Pilots::InProcess(_) => None,
+    };
     let wall_s = started.elapsed().as_secs_f64();
     let report = Report {
         mode: if args.sitl { "sitl" } else { "in-process" },
@@ -265,7 +374,9 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
         simulated_s,
         wall_s,
         real_time_factor: simulated_s / wall_s,
+        faults: args.faults.clone(),
         scenes: reports,
+        sitl_session,
     };
     let text = serde_json::to_string(&report)?;
     match &args.json {
@@ -280,6 +391,31 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
         None => {}
     }
     Ok(())
+}
+
+/// Subscribes to `key` through `connect` and keeps the number of samples received in
+/// `count_file`, until killed.
+fn run_peer(connect: &str, key: &str, count_file: &Path) -> Result<()> {
+    use zenoh::Wait;
+    let session = open_session(&[], &[connect.to_owned()]).map_err(anyhow::Error::msg)?;
+    let received = Arc::new(AtomicU64::new(0));
+    let counter = received.clone();
+    let _subscriber = session
+        .declare_subscriber(key.to_owned())
+        .callback(move |_| {
+            counter.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+    let partial = count_file.with_extension("partial");
+    loop {
+        // Written whole, then renamed, so a reader never sees half a number.
+        std::fs::write(&partial, received.load(Ordering::Relaxed).to_string())
+            .with_context(|| format!("writing {}", partial.display()))?;
+        std::fs::rename(&partial, count_file)
+            .with_context(|| format!("writing {}", count_file.display()))?;
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 fn main() {
@@ -300,6 +436,11 @@ fn main() {
         } => preset(name, *seed)
             .map_err(anyhow::Error::from)
             .and_then(|scene| scene.save(out).map_err(anyhow::Error::from)),
+        Commands::Peer {
+            connect,
+            key,
+            count_file,
+        } => run_peer(connect, key, count_file),
     };
     if let Err(e) = result {
         eprintln!("asternav-sim: error: {e:#}");

@@ -234,7 +234,7 @@ impl Runtime {
                 config.camera.replay_loop,
             )),
             CameraSource::Zenoh(key) => match &session {
-                Some(session) => Box::new(ZenohCamera::new(session.clone(), key)),
+                Some(session) => Box::new(ZenohCamera::new(session.clone(), key, (height, width))),
                 None => {
                     return Err(StartError::Zenoh(
                         "no session for the Zenoh camera".to_owned(),

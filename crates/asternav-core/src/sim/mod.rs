@@ -18,9 +18,11 @@
 //! - [`flight`] owns one closed-loop flight and its outcome, driving any [`flight::Pilot`]:
 //!   the runtime's perception in this process (`inprocess`) or the unmodified
 //!   `asternav-onboard` over Zenoh and MAVLink (`sitl`), both with the `onboard` feature.
+//! - [`faults`] owns the faults a software-in-the-loop flight can inject, and their text form.
 
 use std::path::PathBuf;
 
+pub mod faults;
 pub mod flight;
 mod geometry;
 #[cfg(feature = "onboard")]

@@ -1,5 +1,5 @@
 //! Software in the loop (feature `onboard`): the unmodified `asternav-onboard` flies the
-//! simulated vehicle over its real interfaces.
+//! simulated vehicle over its real interfaces, optionally under injected faults.
 //!
 //! The simulator plays the two peers the runtime has on a drone:
 //! - the **camera**: each rendered frame goes out as an `ANFR` message on a Zenoh key that
@@ -10,25 +10,37 @@
 //!
 //! The runtime runs in real time, so the flight loop does too: [`Pilot::command`] waits until
 //! the tick is due on the wall clock. The runtime is started once and reused for every
-//! flight; it is ready when its own `<prefix>/state` telemetry says the camera is up and
-//! setpoints are going out.
+//! flight (restarted after an injected SIGTERM); it is ready when its own `<prefix>/state`
+//! telemetry says the camera is up and setpoints are going out.
+//!
+//! Faults ([`super::faults`]) start and end on the flight's ticks, so their timing is good to
+//! one tick; the flight log records when each one really started and ended. The log
+//! ([`SitlFlightLog`]) also holds every setpoint datagram that reached the autopilot's socket
+//! with its wall time and fate, and what the autopilot flew at each tick. Over the whole
+//! session ([`SitlSessionLog`]) the pilot samples the runtime's resident memory and keeps
+//! every `<prefix>/stats` message, for soak runs.
 
-use std::fs::File;
+use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom};
 use std::net::{TcpListener, UdpSocket};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{Connectable, MavConnection, MavHeader, UdpConfig, UdpMode};
-use ndarray::Array2;
+use ndarray::{Array2, ArrayView2, s};
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
+use super::faults::{Fault, FaultKind};
 use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;
 use crate::onboard::config::{CameraSource, OnboardConfig};
@@ -42,29 +54,228 @@ const AUTOPILOT_SYSTEM: u8 = 1;
 const AUTOPILOT_COMPONENT: u8 = 1;
 const HEARTBEAT_PERIOD: Duration = Duration::from_millis(500);
 const READY_POLL: Duration = Duration::from_millis(50);
+/// Longest wait for the runtime to exit after SIGINT or SIGTERM.
+const STOP_LIMIT: Duration = Duration::from_secs(10);
+/// `nan-frames` spoils a block this many pixels square at the centre: a small blemish
+/// that the runtime must catch as surely as a whole frame of NaN.
+const NAN_BLOCK_PX: usize = 8;
+/// Most flood messages sent in one burst when the flood thread falls behind its rate.
+const FLOOD_BURST: u64 = 50;
 
-/// Where the runtime is and how long it may take to come up.
+/// Where the runtime is, how long it may take to come up, and what goes wrong.
 #[derive(Debug, Clone)]
 pub struct SitlOptions {
     /// The `asternav-onboard` binary.
     pub onboard_binary: PathBuf,
     /// Longest wait for the runtime to report ready, s.
     pub startup_timeout_s: f64,
-    /// Where the runtime's log (stderr) goes.
+    /// Where the runtime's log (stderr) goes; its config and final stats go beside it.
     pub log_path: PathBuf,
+    /// Faults injected into every flight.
+    pub faults: Vec<Fault>,
+    /// Seeds the random parts of faults (which datagrams are lost, the flood's garbage).
+    pub fault_seed: u64,
+    /// The program that plays the telemetry subscriber of `zenoh-peer-gone`, run as
+    /// `PROGRAM peer --connect ENDPOINT --key KEYEXPR --count-file FILE` (`asternav-sim`).
+    pub peer_program: Option<PathBuf>,
+    /// How often the runtime's resident memory is sampled, s.
+    pub monitor_period_s: f64,
 }
 
-/// The simulated autopilot: heartbeats, and the newest setpoint the runtime sent.
+/// What became of a setpoint datagram that reached the autopilot's socket.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SetpointFate {
+    /// The autopilot took it.
+    Accepted,
+    /// Lost on the way (injected `mavlink-loss`).
+    Lost,
+    /// It arrived while the autopilot was rebooting.
+    Ignored,
+}
+
+/// One setpoint datagram as the autopilot saw it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SetpointEvent {
+    /// Wall time of its arrival on the flight's clock (flight time 0 = the flight's start), s.
+    pub wall_s: f64,
+    /// Body-frame velocity forward, right, down, m/s.
+    pub frd_mps: [f32; 3],
+    /// What became of it.
+    pub fate: SetpointFate,
+}
+
+/// One tick of the flight as the autopilot flew it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TickEvent {
+    /// Flight time, s (negative during the warm-up).
+    pub t_s: f64,
+    /// Wall time on the flight's clock when the tick was taken, s.
+    pub wall_s: f64,
+    /// The newest setpoint accepted since the previous tick, if any.
+    pub setpoint_frd_mps: Option<[f32; 3]>,
+    /// Wall time since the newest setpoint accepted in this flight, s (`None`: none yet).
+    pub setpoint_age_s: Option<f64>,
+}
+
+/// When a fault was really in force.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FaultEvent {
+    /// The fault as specified.
+    pub fault: Fault,
+    /// Wall time on the flight's clock at which it was applied, s (`None`: the flight ended
+    /// before its start).
+    pub started_wall_s: Option<f64>,
+    /// Wall time at which it was lifted, s (`None`: never started; instantaneous faults end
+    /// when they start).
+    pub ended_wall_s: Option<f64>,
+}
+
+/// How the runtime ended after an injected SIGTERM.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RuntimeExit {
+    /// Wall time on the flight's clock of the signal, s.
+    pub signalled_wall_s: f64,
+    /// Wall time at which its exit was seen, s (`None`: it had not exited within 10 s).
+    pub exited_wall_s: Option<f64>,
+    /// Its exit status, when it exited.
+    pub exit_code: Option<i32>,
+    /// The signal that killed it, when one did.
+    pub killed_by_signal: Option<i32>,
+    /// Its final stats (`--stats-out`), when it wrote them.
+    pub final_stats: Option<serde_json::Value>,
+}
+
+/// Everything one flight's peers saw.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SitlFlightLog {
+    /// Session time (since the pilot started) of the flight's time 0, s.
+    pub epoch_session_s: f64,
+    /// Each tick, warm-up included.
+    pub ticks: Vec<TickEvent>,
+    /// Every setpoint datagram that reached the autopilot's socket.
+    pub setpoints: Vec<SetpointEvent>,
+    /// The faults and when they were in force.
+    pub faults: Vec<FaultEvent>,
+    /// Frames published to the runtime.
+    pub frames_published: u64,
+    /// Autopilot heartbeats due in this flight (not rebooting).
+    pub heartbeats: u64,
+    /// Of those, lost to injected `mavlink-loss`.
+    pub heartbeats_lost: u64,
+    /// Garbage messages the `zenoh-flood` peer published.
+    pub flood_messages: u64,
+    /// Telemetry samples the `zenoh-peer-gone` peer received before it vanished.
+    pub telemetry_peer_samples: Option<u64>,
+    /// How the runtime ended, after an injected SIGTERM.
+    pub runtime_exit: Option<RuntimeExit>,
+}
+
+/// The runtime's resident memory at one moment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RssSample {
+    /// Session time, s.
+    pub session_s: f64,
+    /// The runtime process it was read from.
+    pub pid: u32,
+    /// `VmRSS` of `/proc/PID/status`, KiB.
+    pub rss_kib: u64,
+}
+
+/// One `<prefix>/stats` message of the runtime.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StatsSample {
+    /// Session time of its arrival, s.
+    pub session_s: f64,
+    /// The message as published (docs/telemetry.md).
+    pub stats: serde_json::Value,
+}
+
+/// The whole session: the runtime's memory and stats over time, its log and how it ended.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SitlSessionLog {
+    /// Wall time from the pilot's start to the runtime's exit, s.
+    pub session_s: f64,
+    /// Runtime processes started (more than one after an injected SIGTERM).
+    pub runtime_starts: u32,
+    /// Session time at which each runtime reported ready, s.
+    pub ready_session_s: Vec<f64>,
+    /// Resident memory, every `monitor_period_s`.
+    pub rss: Vec<RssSample>,
+    /// Every stats message received.
+    pub stats: Vec<StatsSample>,
+    /// Setpoints the autopilot accepted over the session.
+    pub setpoints_accepted: u64,
+    /// The last runtime's exit status.
+    pub exit_code: Option<i32>,
+    /// The last runtime's final stats (`--stats-out`).
+    pub final_stats: Option<serde_json::Value>,
+    /// The runtime log's size, bytes, and lines.
+    pub log_bytes: u64,
+    /// Lines in the runtime log.
+    pub log_lines: u64,
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// Seconds from `earlier` to `later`, negative when `later` comes first.
+fn seconds_between(earlier: Instant, later: Instant) -> f64 {
+    match later.checked_duration_since(earlier) {
+        Some(after) => after.as_secs_f64(),
+        None => -earlier.duration_since(later).as_secs_f64(),
+    }
+}
+
+/// Faults of the MAVLink link, set by the pilot and read by the autopilot's threads.
+#[derive(Debug, Default)]
+struct LinkFaults {
+    /// The datagram loss probability, as f64 bits (0 = no loss).
+    loss_bits: AtomicU64,
+    rebooting: AtomicBool,
+}
+
+impl LinkFaults {
+    fn loss(&self) -> f64 {
+        f64::from_bits(self.loss_bits.load(Ordering::Acquire))
+    }
+
+    fn set_loss(&self, fraction: f64) {
+        self.loss_bits.store(fraction.to_bits(), Ordering::Release);
+    }
+
+    /// Whether the next datagram is lost.
+    fn loses(&self, rng: &mut ChaCha8Rng) -> bool {
+        let loss = self.loss();
+        loss > 0.0 && rng.random::<f64>() < loss
+    }
+}
+
+/// What the autopilot has seen, shared between its threads and the pilot.
+#[derive(Debug, Default)]
+struct AutopilotBook {
+    /// The newest accepted setpoint not yet taken by a tick.
+    pending: Option<VelocityCommand>,
+    last_accepted: Option<Instant>,
+    arrivals: Vec<(Instant, [f32; 3], SetpointFate)>,
+    accepted_total: u64,
+    heartbeats: u64,
+    heartbeats_lost: u64,
+}
+
+/// The simulated autopilot: heartbeats, and the setpoints the runtime sent.
 struct Autopilot {
-    latest: Arc<Mutex<Option<VelocityCommand>>>,
-    received: Arc<AtomicU64>,
+    book: Arc<Mutex<AutopilotBook>>,
+    faults: Arc<LinkFaults>,
     running: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
 }
 
 impl Autopilot {
-    /// Binds a loopback UDP port and starts heartbeating to whoever talks to it.
-    fn start() -> Result<(Self, u16), FlightError> {
+    /// Binds a loopback UDP port and starts heartbeating to whoever talks to it; `seed`
+    /// decides which datagrams an injected loss drops.
+    fn start(seed: u64) -> Result<(Self, u16), FlightError> {
         let io =
             |what: &str, e: std::io::Error| FlightError::Pilot(format!("autopilot {what}: {e}"));
         let socket = UdpSocket::bind("127.0.0.1:0").map_err(|e| io("bind", e))?;
@@ -75,8 +286,8 @@ impl Autopilot {
             .connect::<MavMessage>()
             .map_err(|e| io("connect", e))?;
         let connection = Arc::new(connection);
-        let latest = Arc::new(Mutex::new(None));
-        let received = Arc::new(AtomicU64::new(0));
+        let book = Arc::new(Mutex::new(AutopilotBook::default()));
+        let faults = Arc::new(LinkFaults::default());
         let running = Arc::new(AtomicBool::new(true));
         let header = MavHeader {
             system_id: u32::from(AUTOPILOT_SYSTEM),
@@ -93,41 +304,72 @@ impl Autopilot {
             mavlink_version: 3,
         });
         let beat = {
-            let (connection, running) = (connection.clone(), running.clone());
+            let (connection, book, faults, running) = (
+                connection.clone(),
+                book.clone(),
+                faults.clone(),
+                running.clone(),
+            );
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
             std::thread::spawn(move || {
                 while running.load(Ordering::Acquire) {
-                    // Nothing is sent until the runtime's first datagram names the peer.
-                    let _ = connection.send(&header, &heartbeat);
+                    if !faults.rebooting.load(Ordering::Acquire) {
+                        let lost = faults.loses(&mut rng);
+                        if !lost {
+                            // Nothing is sent until the runtime's first datagram names the peer.
+                            let _ = connection.send(&header, &heartbeat);
+                        }
+                        let mut book = lock(&book);
+                        book.heartbeats += 1;
+                        book.heartbeats_lost += u64::from(lost);
+                    }
                     std::thread::sleep(HEARTBEAT_PERIOD);
                 }
             })
         };
         let listen = {
-            let (latest, received, running) = (latest.clone(), received.clone(), running.clone());
+            let (book, faults, running) = (book.clone(), faults.clone(), running.clone());
+            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(1));
             std::thread::spawn(move || {
                 while running.load(Ordering::Acquire) {
-                    let Ok((_, MavMessage::SET_POSITION_TARGET_LOCAL_NED(setpoint))) =
-                        connection.recv()
-                    else {
+                    let Ok((_, message)) = connection.recv() else {
+                        continue;
+                    };
+                    // Every datagram runs the loss lottery, heartbeats included.
+                    let lost = faults.loses(&mut rng);
+                    let MavMessage::SET_POSITION_TARGET_LOCAL_NED(setpoint) = message else {
                         continue;
                     };
                     if setpoint.coordinate_frame != SETPOINT_FRAME {
                         continue;
                     }
-                    *latest.lock().unwrap_or_else(PoisonError::into_inner) =
-                        Some(VelocityCommand {
+                    let now = Instant::now();
+                    let fate = if lost {
+                        SetpointFate::Lost
+                    } else if faults.rebooting.load(Ordering::Acquire) {
+                        SetpointFate::Ignored
+                    } else {
+                        SetpointFate::Accepted
+                    };
+                    let mut book = lock(&book);
+                    book.arrivals
+                        .push((now, [setpoint.vx, setpoint.vy, setpoint.vz], fate));
+                    if fate == SetpointFate::Accepted {
+                        book.pending = Some(VelocityCommand {
                             forward_mps: setpoint.vx,
                             right_mps: setpoint.vy,
                             down_mps: setpoint.vz,
                         });
-                    received.fetch_add(1, Ordering::Relaxed);
+                        book.last_accepted = Some(now);
+                        book.accepted_total += 1;
+                    }
                 }
             })
         };
         Ok((
             Self {
-                latest,
-                received,
+                book,
+                faults,
                 running,
                 threads: vec![beat, listen],
             },
@@ -135,11 +377,14 @@ impl Autopilot {
         ))
     }
 
-    fn take_latest(&self) -> Option<VelocityCommand> {
-        self.latest
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .take()
+    /// Forgets everything of the previous flight but the session total.
+    fn begin_flight(&self) {
+        let mut book = lock(&self.book);
+        book.pending = None;
+        book.last_accepted = None;
+        book.arrivals.clear();
+        book.heartbeats = 0;
+        book.heartbeats_lost = 0;
     }
 
     fn stop(&mut self) {
@@ -150,20 +395,272 @@ impl Autopilot {
     }
 }
 
+/// The simulator's Zenoh peer: it listens where the runtime connects, publishes the camera's
+/// frames and keeps the runtime's stats.
+struct CameraPeer {
+    session: Arc<zenoh::Session>,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    stats_subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl CameraPeer {
+    fn open(
+        locator: &str,
+        frame_key: &str,
+        stats_key: &str,
+        stats: Arc<Mutex<Vec<StatsSample>>>,
+        session_start: Instant,
+    ) -> Result<Self, FlightError> {
+        let session = open_session(&[locator.to_owned()], &[]).map_err(FlightError::Pilot)?;
+        let publisher = session
+            .declare_publisher(frame_key.to_owned())
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| FlightError::Pilot(format!("declaring {frame_key}: {e}")))?;
+        let stats_subscriber = session
+            .declare_subscriber(stats_key.to_owned())
+            .callback(move |sample| {
+                let payload = sample.payload().to_bytes();
+                if let Ok(value) = serde_json::from_slice(&payload) {
+                    lock(&stats).push(StatsSample {
+                        session_s: session_start.elapsed().as_secs_f64(),
+                        stats: value,
+                    });
+                }
+            })
+            .wait()
+            .map_err(|e| FlightError::Pilot(format!("subscribing to {stats_key}: {e}")))?;
+        Ok(Self {
+            session,
+            publisher,
+            stats_subscriber,
+        })
+    }
+
+    /// Closes the session: to the runtime, its camera peer is gone.
+    fn close(self) {
+        let Self {
+            session,
+            publisher,
+            stats_subscriber,
+        } = self;
+        drop(publisher);
+        drop(stats_subscriber);
+        if let Err(e) = session.close().wait() {
+            tracing::warn!("closing the simulator's Zenoh session: {e}");
+        }
+    }
+}
+
+/// Samples the runtime's resident memory in the background.
+struct Monitor {
+    pid: Arc<AtomicU32>,
+    rss: Arc<Mutex<Vec<RssSample>>>,
+    running: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Monitor {
+    fn start(period: Duration, session_start: Instant) -> Self {
+        let pid = Arc::new(AtomicU32::new(0));
+        let rss = Arc::new(Mutex::new(Vec::new()));
+        let running = Arc::new(AtomicBool::new(true));
+        let thread = {
+            let (pid, rss, running) = (pid.clone(), rss.clone(), running.clone());
+            std::thread::spawn(move || {
+                let mut next = Instant::now();
+                while running.load(Ordering::Acquire) {
+                    if Instant::now() >= next {
+                        next += period;
+                        let process = pid.load(Ordering::Acquire);
+                        if let Some(rss_kib) = resident_kib(process) {
+                            lock(&rss).push(RssSample {
+                                session_s: session_start.elapsed().as_secs_f64(),
+                                pid: process,
+                                rss_kib,
+                            });
+                        }
+                    }
+                    std::thread::sleep(Duration::from_millis(50).min(period));
+                }
+            })
+        };
+        Self {
+            pid,
+            rss,
+            running,
+            thread: Some(thread),
+        }
+    }
+
+    fn stop(&mut self) {
+        self.running.store(false, Ordering::Release);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// `VmRSS` of a live process, KiB.
+fn resident_kib(pid: u32) -> Option<u64> {
+    if pid == 0 {
+        return None;
+    }
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|line| line.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// A second Zenoh peer publishing garbage on the camera key.
+struct Flood {
+    running: Arc<AtomicBool>,
+    thread: JoinHandle<Result<u64, String>>,
+}
+
+impl Flood {
+    /// Starts the flood's thread, which connects its own session (so the flight's ticks,
+    /// and the camera's frames, never wait for it) and publishes until stopped.
+    fn start(endpoint: String, key: String, rate_hz: f64, seed: u64, size: (usize, usize)) -> Self {
+        let running = Arc::new(AtomicBool::new(true));
+        let thread = {
+            let running = running.clone();
+            std::thread::spawn(move || {
+                let session = open_session(&[], &[endpoint])?;
+                let publisher = session
+                    .declare_publisher(key.clone())
+                    .congestion_control(CongestionControl::Drop)
+                    .wait()
+                    .map_err(|e| format!("declaring {key}: {e}"))?;
+                let (wrong_size, truncated) = malformed_frames(size);
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut noise = Vec::new();
+                let started = Instant::now();
+                let mut sent = 0_u64;
+                while running.load(Ordering::Acquire) {
+                    let due = (started.elapsed().as_secs_f64() * rate_hz) as u64;
+                    for _ in 0..due.saturating_sub(sent).min(FLOOD_BURST) {
+                        let payload = match sent % 3 {
+                            0 => {
+                                noise.resize(rng.random_range(1..=256), 0);
+                                rng.fill_bytes(&mut noise);
+                                noise.as_slice()
+                            }
+                            1 => wrong_size.as_slice(),
+                            _ => truncated.as_slice(),
+                        };
+                        let _ = publisher.put(payload).wait();
+                        sent += 1;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                drop(publisher);
+                let _ = session.close().wait();
+                Ok(sent)
+            })
+        };
+        Self { running, thread }
+    }
+
+    /// Stops the flood; returns how many messages it published.
+    fn stop(self) -> Result<u64, FlightError> {
+        self.running.store(false, Ordering::Release);
+        match self.thread.join() {
+            Ok(result) => result.map_err(|e| FlightError::Pilot(format!("zenoh-flood: {e}"))),
+            Err(_) => Err(FlightError::Pilot(
+                "the zenoh-flood thread panicked".to_owned(),
+            )),
+        }
+    }
+}
+
+/// Two `ANFR` messages the runtime must skip: a well-formed frame of the wrong size, and a
+/// header of the right size whose pixels are cut short.
+fn malformed_frames(size: (usize, usize)) -> (Vec<u8>, Vec<u8>) {
+    let header = FrameHeader {
+        width: 4,
+        height: 3,
+        encoding: FrameEncoding::F32,
+        sequence: 1,
+        capture_time_unix_ns: 0,
+    };
+    let mut wrong_size = Vec::new();
+    encode_frame(
+        &header,
+        &Array2::<f32>::zeros((3, 4)).view(),
+        &mut wrong_size,
+    );
+    let mut truncated = wrong_size.clone();
+    // Width and height sit at bytes 8 and 10 of the header (docs/telemetry.md).
+    truncated[8..10].copy_from_slice(&(size.1 as u16).to_le_bytes());
+    truncated[10..12].copy_from_slice(&(size.0 as u16).to_le_bytes());
+    (wrong_size, truncated)
+}
+
+/// A fault of the current flight and when it was in force.
+#[derive(Debug, Clone, Copy)]
+struct FaultState {
+    fault: Fault,
+    started: Option<Instant>,
+    ended: Option<Instant>,
+}
+
+impl FaultState {
+    fn active(&self) -> bool {
+        self.started.is_some() && self.ended.is_none()
+    }
+}
+
+/// What the camera sends while faults are in force.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum CameraEffect {
+    Normal,
+    Silent,
+    Nan,
+    Constant(f32),
+}
+
+/// The current flight's faults and the peers they brought.
+#[derive(Default)]
+struct FlightState {
+    faults: Vec<FaultState>,
+    ticks: Vec<TickEvent>,
+    frames_published: u64,
+    flood: Option<Flood>,
+    flood_messages: u64,
+    peer: Option<(Child, PathBuf)>,
+    telemetry_peer_samples: Option<u64>,
+    runtime_exit: Option<RuntimeExit>,
+    /// The wall-clock instant of flight time 0, and the flight time it was taken at.
+    epoch: Option<(Instant, f64)>,
+}
+
 /// `asternav-onboard` in a child process, flying through Zenoh and MAVLink.
 pub struct SitlPilot {
+    options: SitlOptions,
     child: Child,
+    runtime_starts: u32,
+    ready_session_s: Vec<f64>,
+    stats_out: PathBuf,
+    /// SIGTERM was injected; the runtime is exiting or gone.
+    terminated: bool,
     autopilot: Autopilot,
-    /// Kept open for the publisher's sake.
-    _session: Arc<zenoh::Session>,
-    publisher: zenoh::pubsub::Publisher<'static>,
+    camera: Option<CameraPeer>,
+    monitor: Monitor,
+    stats: Arc<Mutex<Vec<StatsSample>>>,
+    locator: String,
+    prefix: String,
+    frame_key: String,
+    /// Where the runtime itself listens, when a fault needs a second peer to reach it.
+    runtime_listener: Option<String>,
     config_path: PathBuf,
-    log_path: PathBuf,
     encoded: Vec<u8>,
+    scratch: Array2<f32>,
     sequence: u64,
     size: (usize, usize),
-    /// The wall-clock instant of flight time 0 of the current flight.
-    epoch: Option<(Instant, f64)>,
+    session_start: Instant,
+    flight: FlightState,
+    /// A failure while restoring the setup between flights, reported by the next tick.
+    deferred: Option<FlightError>,
 }
 
 impl std::fmt::Debug for SitlPilot {
@@ -171,6 +668,7 @@ impl std::fmt::Debug for SitlPilot {
         f.debug_struct("SitlPilot")
             .field("pid", &self.child.id())
             .field("sequence", &self.sequence)
+            .field("faults", &self.options.faults)
             .finish_non_exhaustive()
     }
 }
@@ -186,6 +684,32 @@ fn absolute(path: &Path) -> Result<PathBuf, FlightError> {
     std::path::absolute(path).map_err(|e| FlightError::Pilot(format!("{}: {e}", path.display())))
 }
 
+/// Sends `signal` (a name such as `INT`) to a process, through kill(1) since the crate
+/// forbids unsafe code.
+fn send_signal(pid: u32, signal: &str) {
+    let _ = Command::new("kill")
+        .arg(format!("-{signal}"))
+        .arg(pid.to_string())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status();
+}
+
+fn wait_exit(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
+    let deadline = Instant::now() + limit;
+    loop {
+        match child.try_wait() {
+            Ok(Some(status)) => return Some(status),
+            Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+            _ => return None,
+        }
+    }
+}
+
+fn read_stats(path: &Path) -> Option<serde_json::Value> {
+    serde_json::from_slice(&std::fs::read(path).ok()?).ok()
+}
+
 impl SitlPilot {
     /// Starts the runtime on `config` (perception, planner and control as configured; camera,
     /// link and telemetry pointed at this simulator) for frames of `size` = (rows, columns),
@@ -195,31 +719,54 @@ impl SitlPilot {
         size: (usize, usize),
         options: &SitlOptions,
     ) -> Result<Self, FlightError> {
-        let (autopilot, mavlink_port) = Autopilot::start()?;
-        let zenoh_port = free_tcp_port()?;
-        let locator = format!("tcp/127.0.0.1:{zenoh_port}");
-        let session =
-            open_session(std::slice::from_ref(&locator), &[]).map_err(FlightError::Pilot)?;
+        let needs_runtime_listener = options.faults.iter().any(|fault| {
+            matches!(
+                fault.kind,
+                FaultKind::ZenohFlood { .. } | FaultKind::ZenohPeerGone
+            )
+        });
+        if options
+            .faults
+            .iter()
+            .any(|f| f.kind == FaultKind::ZenohPeerGone)
+            && options.peer_program.is_none()
+        {
+            return Err(FlightError::Params(
+                "zenoh-peer-gone needs a peer program (asternav-sim)".to_owned(),
+            ));
+        }
+        if !(options.monitor_period_s.is_finite() && options.monitor_period_s >= 0.05) {
+            return Err(FlightError::Params(format!(
+                "monitor_period_s = {} must be at least 0.05 s",
+                options.monitor_period_s
+            )));
+        }
+        let session_start = Instant::now();
+        let (autopilot, mavlink_port) = Autopilot::start(options.fault_seed)?;
+        let locator = format!("tcp/127.0.0.1:{}", free_tcp_port()?);
         let prefix = format!("asternav-sim/{}", std::process::id());
         let frame_key = format!("{prefix}/camera");
-        let publisher = session
-            .declare_publisher(frame_key.clone())
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(|e| FlightError::Pilot(format!("declaring {frame_key}: {e}")))?;
-        let state = session
-            .declare_subscriber(format!("{prefix}/state"))
-            .with(zenoh::handlers::RingChannel::new(4))
-            .wait()
-            .map_err(|e| FlightError::Pilot(format!("subscribing to {prefix}/state: {e}")))?;
+        let stats = Arc::new(Mutex::new(Vec::new()));
+        let camera = CameraPeer::open(
+            &locator,
+            &frame_key,
+            &format!("{prefix}/stats"),
+            stats.clone(),
+            session_start,
+        )?;
+        let runtime_listener = if needs_runtime_listener {
+            Some(format!("tcp/127.0.0.1:{}", free_tcp_port()?))
+        } else {
+            None
+        };
 
         let mut runtime = config.clone();
-        runtime.camera.source = CameraSource::Zenoh(frame_key);
+        runtime.camera.source = CameraSource::Zenoh(frame_key.clone());
         runtime.mavlink.url = format!("udpout:127.0.0.1:{mavlink_port}");
         runtime.telemetry.enabled = true;
-        runtime.telemetry.prefix = prefix;
-        runtime.telemetry.listen = Vec::new();
-        runtime.telemetry.connect = vec![locator];
+        runtime.telemetry.prefix.clone_from(&prefix);
+        runtime.telemetry.listen = runtime_listener.iter().cloned().collect();
+        runtime.telemetry.connect = vec![locator.clone()];
         runtime.perception.model = absolute(&runtime.perception.model)?;
         if let Some(bank) = &runtime.optics.bank {
             runtime.optics.bank = Some(absolute(bank)?);
@@ -229,39 +776,60 @@ impl SitlPilot {
         let config_path = options.log_path.with_extension("toml");
         std::fs::write(&config_path, text)
             .map_err(|e| FlightError::Pilot(format!("{}: {e}", config_path.display())))?;
-        let log = File::create(&options.log_path)
-            .map_err(|e| FlightError::Pilot(format!("{}: {e}", options.log_path.display())))?;
-        let child = Command::new(&options.onboard_binary)
-            .arg("-c")
-            .arg(&config_path)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .map_err(|e| {
-                FlightError::Pilot(format!("{}: {e}", options.onboard_binary.display()))
-            })?;
+        let stats_out = options.log_path.with_extension("stats-1.json");
+        let child = spawn_runtime(options, &config_path, &stats_out, false)?;
+        let monitor = Monitor::start(
+            Duration::from_secs_f64(options.monitor_period_s),
+            session_start,
+        );
+        monitor.pid.store(child.id(), Ordering::Release);
         let mut pilot = Self {
+            options: options.clone(),
             child,
+            runtime_starts: 1,
+            ready_session_s: Vec::new(),
+            stats_out,
+            terminated: false,
             autopilot,
-            _session: session,
-            publisher,
+            camera: Some(camera),
+            monitor,
+            stats,
+            locator,
+            prefix,
+            frame_key,
+            runtime_listener,
             config_path,
-            log_path: options.log_path.clone(),
             encoded: Vec::new(),
+            scratch: Array2::zeros(size),
             sequence: 0,
             size,
-            epoch: None,
+            session_start,
+            flight: FlightState::default(),
+            deferred: None,
         };
-        // Blank frames until the runtime's camera is up; the flight's warm-up ticks then give
-        // its planner real frames of the start pose.
-        let blank = RenderedFrame {
-            image: Array2::zeros(size),
-            depth_m: Array2::zeros(size),
+        pilot.wait_ready()?;
+        Ok(pilot)
+    }
+
+    /// Publishes blank frames until the runtime's telemetry says its camera is up and its
+    /// setpoints go out; the flight's warm-up ticks then give its planner real frames of
+    /// the start pose.
+    fn wait_ready(&mut self) -> Result<(), FlightError> {
+        let session = match &self.camera {
+            Some(camera) => camera.session.clone(),
+            None => return Err(FlightError::Pilot("no Zenoh session".to_owned())),
         };
-        let deadline = Instant::now() + Duration::from_secs_f64(options.startup_timeout_s);
+        let state_key = format!("{}/state", self.prefix);
+        let state = session
+            .declare_subscriber(state_key.clone())
+            .with(zenoh::handlers::RingChannel::new(4))
+            .wait()
+            .map_err(|e| FlightError::Pilot(format!("subscribing to {state_key}: {e}")))?;
+        let timeout = self.options.startup_timeout_s;
+        let deadline = Instant::now() + Duration::from_secs_f64(timeout);
+        let blank = Array2::<f32>::zeros(self.size);
         loop {
-            pilot.check_alive()?;
+            self.check_alive()?;
             while let Ok(Some(sample)) = state.try_recv() {
                 let payload = sample.payload().to_bytes();
                 let ready =
@@ -270,48 +838,126 @@ impl SitlPilot {
                     });
                 if ready {
                     let _ = state.undeclare().wait();
-                    return Ok(pilot);
+                    self.ready_session_s
+                        .push(self.session_start.elapsed().as_secs_f64());
+                    return Ok(());
                 }
             }
             if Instant::now() > deadline {
-                return Err(pilot.failure(&format!(
-                    "the runtime was not ready after {} s",
-                    options.startup_timeout_s
-                )));
+                return Err(self.failure(&format!("the runtime was not ready after {timeout} s")));
             }
-            pilot.publish(&blank)?;
+            self.publish(&blank.view())?;
             std::thread::sleep(READY_POLL);
         }
     }
 
-    /// Setpoints received from the runtime so far.
+    /// Starts a new runtime after an injected SIGTERM ended the last one.
+    fn restart(&mut self) -> Result<(), FlightError> {
+        self.runtime_starts += 1;
+        self.stats_out = self
+            .options
+            .log_path
+            .with_extension(format!("stats-{}.json", self.runtime_starts));
+        self.child = spawn_runtime(&self.options, &self.config_path, &self.stats_out, true)?;
+        self.monitor.pid.store(self.child.id(), Ordering::Release);
+        self.terminated = false;
+        self.wait_ready()
+    }
+
+    /// Setpoints the autopilot accepted so far, over the session.
     pub fn setpoints_received(&self) -> u64 {
-        self.autopilot.received.load(Ordering::Relaxed)
+        lock(&self.autopilot.book).accepted_total
     }
 
-    /// Stops the runtime the way systemd does (SIGINT, then a bounded wait) and reports its
-    /// exit; the runtime's log stays at the configured path.
-    pub fn finish(mut self) -> Result<(), FlightError> {
-        self.stop_runtime()
+    /// Ends the flight's faults (the camera peer back, the link clean, extra peers gone) and
+    /// returns what its peers saw. Call it after each flight.
+    pub fn take_flight_log(&mut self) -> Result<SitlFlightLog, FlightError> {
+        let restored = self.end_faults();
+        self.settle_termination();
+        let epoch = self.flight.epoch;
+        let wall =
+            |at: Instant| epoch.map_or(0.0, |(instant, t_s)| t_s + seconds_between(instant, at));
+        let book = lock(&self.autopilot.book);
+        let setpoints = book
+            .arrivals
+            .iter()
+            .map(|&(at, frd_mps, fate)| SetpointEvent {
+                wall_s: wall(at),
+                frd_mps,
+                fate,
+            })
+            .collect();
+        let log = SitlFlightLog {
+            epoch_session_s: epoch.map_or(0.0, |(instant, t_s)| {
+                seconds_between(self.session_start, instant) - t_s
+            }),
+            ticks: std::mem::take(&mut self.flight.ticks),
+            setpoints,
+            faults: self
+                .flight
+                .faults
+                .iter()
+                .map(|state| FaultEvent {
+                    fault: state.fault,
+                    started_wall_s: state.started.map(wall),
+                    ended_wall_s: state.ended.map(wall),
+                })
+                .collect(),
+            frames_published: self.flight.frames_published,
+            heartbeats: book.heartbeats,
+            heartbeats_lost: book.heartbeats_lost,
+            flood_messages: self.flight.flood_messages,
+            telemetry_peer_samples: self.flight.telemetry_peer_samples,
+            runtime_exit: self.flight.runtime_exit.take(),
+        };
+        drop(book);
+        restored.map(|()| log)
     }
 
-    fn stop_runtime(&mut self) -> Result<(), FlightError> {
+    /// Stops the runtime the way systemd does (SIGINT, then a bounded wait) and returns the
+    /// session's log; the runtime's log stays at the configured path.
+    pub fn finish(mut self) -> Result<SitlSessionLog, FlightError> {
+        let restored = self.end_faults();
+        self.settle_termination();
+        let status = self.stop_runtime();
         self.autopilot.stop();
-        if self.child.try_wait().ok().flatten().is_none() {
-            let _ = Command::new("kill")
-                .arg("-INT")
-                .arg(self.child.id().to_string())
-                .status();
-            let deadline = Instant::now() + Duration::from_secs(10);
-            while self.child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(20));
-            }
+        self.monitor.stop();
+        if let Some(camera) = self.camera.take() {
+            camera.close();
         }
         let _ = std::fs::remove_file(&self.config_path);
-        match self.child.try_wait() {
-            Ok(Some(status)) if status.success() => Ok(()),
-            Ok(Some(status)) => Err(self.failure(&format!("the runtime exited with {status}"))),
-            _ => {
+        let (log_bytes, log_lines) = std::fs::read(&self.options.log_path)
+            .map(|text| (text.len() as u64, count_lines(&text)))
+            .unwrap_or((0, 0));
+        let log = SitlSessionLog {
+            session_s: self.session_start.elapsed().as_secs_f64(),
+            runtime_starts: self.runtime_starts,
+            ready_session_s: std::mem::take(&mut self.ready_session_s),
+            rss: std::mem::take(&mut *lock(&self.monitor.rss)),
+            stats: std::mem::take(&mut *lock(&self.stats)),
+            setpoints_accepted: lock(&self.autopilot.book).accepted_total,
+            exit_code: status.as_ref().ok().and_then(|s| s.code()),
+            final_stats: read_stats(&self.stats_out),
+            log_bytes,
+            log_lines,
+        };
+        restored?;
+        match status {
+            Ok(status) if status.success() => Ok(log),
+            Ok(status) => Err(self.failure(&format!("the runtime exited with {status}"))),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// SIGINT and a bounded wait, unless the runtime has exited already.
+    fn stop_runtime(&mut self) -> Result<ExitStatus, FlightError> {
+        if let Ok(Some(status)) = self.child.try_wait() {
+            return Ok(status);
+        }
+        send_signal(self.child.id(), "INT");
+        match wait_exit(&mut self.child, STOP_LIMIT) {
+            Some(status) => Ok(status),
+            None => {
                 let _ = self.child.kill();
                 let _ = self.child.wait();
                 Err(self.failure("the runtime did not stop within 10 s of SIGINT"))
@@ -320,6 +966,9 @@ impl SitlPilot {
     }
 
     fn check_alive(&mut self) -> Result<(), FlightError> {
+        if self.terminated {
+            return Ok(());
+        }
         match self.child.try_wait() {
             Ok(None) => Ok(()),
             Ok(Some(status)) => Err(self.failure(&format!("the runtime exited with {status}"))),
@@ -331,19 +980,29 @@ impl SitlPilot {
     fn failure(&self, what: &str) -> FlightError {
         FlightError::Pilot(format!(
             "{what}; its log ({}) ends:\n{}",
-            self.log_path.display(),
-            log_tail(&self.log_path, 2000)
+            self.options.log_path.display(),
+            log_tail(&self.options.log_path, 2000)
         ))
     }
 
-    fn publish(&mut self, frame: &RenderedFrame) -> Result<(), FlightError> {
-        let (rows, cols) = frame.image.dim();
+    /// The flight's clock: flight time 0 is the flight's start, in wall seconds.
+    fn wall_s(&self, at: Instant) -> f64 {
+        self.flight
+            .epoch
+            .map_or(0.0, |(instant, t_s)| t_s + seconds_between(instant, at))
+    }
+
+    fn publish(&mut self, image: &ArrayView2<'_, f32>) -> Result<(), FlightError> {
+        let (rows, cols) = image.dim();
         if (rows, cols) != self.size {
             return Err(FlightError::Pilot(format!(
                 "frame is {rows}x{cols}, the runtime expects {}x{}",
                 self.size.0, self.size.1
             )));
         }
+        let Some(camera) = &self.camera else {
+            return Ok(());
+        };
         self.sequence += 1;
         let capture_time_unix_ns = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -355,42 +1014,358 @@ impl SitlPilot {
             sequence: self.sequence,
             capture_time_unix_ns,
         };
-        encode_frame(&header, &frame.image.view(), &mut self.encoded);
-        self.publisher
+        encode_frame(&header, image, &mut self.encoded);
+        camera
+            .publisher
             .put(self.encoded.as_slice())
             .wait()
             .map_err(|e| FlightError::Pilot(format!("publishing a frame: {e}")))
     }
+
+    /// What the camera sends now: silence beats spoiled frames, NaN beats constant ones.
+    fn camera_effect(&self) -> CameraEffect {
+        let mut effect = CameraEffect::Normal;
+        for state in self.flight.faults.iter().filter(|state| state.active()) {
+            let this = match state.fault.kind {
+                FaultKind::CameraFreeze | FaultKind::CameraDisconnect => CameraEffect::Silent,
+                FaultKind::NanFrames => CameraEffect::Nan,
+                FaultKind::ConstantFrames { value } => CameraEffect::Constant(value),
+                _ => continue,
+            };
+            let rank = |e: CameraEffect| match e {
+                CameraEffect::Normal => 0,
+                CameraEffect::Constant(_) => 1,
+                CameraEffect::Nan => 2,
+                CameraEffect::Silent => 3,
+            };
+            if rank(this) > rank(effect) {
+                effect = this;
+            }
+        }
+        effect
+    }
+
+    /// Starts and ends the flight's faults due at flight time `t_s`.
+    fn update_faults(&mut self, t_s: f64) -> Result<(), FlightError> {
+        for index in 0..self.flight.faults.len() {
+            let state = self.flight.faults[index];
+            if state.started.is_none() && t_s >= state.fault.start_s {
+                self.start_fault(index)?;
+            }
+            let state = self.flight.faults[index];
+            if state.active() && t_s >= state.fault.end_s() {
+                self.end_fault(index)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn start_fault(&mut self, index: usize) -> Result<(), FlightError> {
+        let fault = self.flight.faults[index].fault;
+        self.flight.faults[index].started = Some(Instant::now());
+        match fault.kind {
+            FaultKind::CameraFreeze | FaultKind::NanFrames | FaultKind::ConstantFrames { .. } => {}
+            FaultKind::CameraDisconnect => {
+                if let Some(camera) = self.camera.take() {
+                    camera.close();
+                }
+            }
+            FaultKind::MavlinkLoss { fraction } => self.autopilot.faults.set_loss(fraction),
+            FaultKind::AutopilotReboot => {
+                self.autopilot
+                    .faults
+                    .rebooting
+                    .store(true, Ordering::Release);
+            }
+            FaultKind::ZenohFlood { rate_hz } => {
+                let endpoint = self.runtime_endpoint()?;
+                let seed = self.options.fault_seed.wrapping_add(2 + index as u64);
+                self.flight.flood = Some(Flood::start(
+                    endpoint,
+                    self.frame_key.clone(),
+                    rate_hz,
+                    seed,
+                    self.size,
+                ));
+            }
+            FaultKind::ZenohPeerGone => self.start_telemetry_peer()?,
+            FaultKind::Sigterm => {
+                send_signal(self.child.id(), "TERM");
+                self.terminated = true;
+                let now = Instant::now();
+                self.flight.runtime_exit = Some(RuntimeExit {
+                    signalled_wall_s: self.wall_s(now),
+                    exited_wall_s: None,
+                    exit_code: None,
+                    killed_by_signal: None,
+                    final_stats: None,
+                });
+                self.flight.faults[index].ended = Some(now);
+            }
+        }
+        Ok(())
+    }
+
+    fn end_fault(&mut self, index: usize) -> Result<(), FlightError> {
+        let fault = self.flight.faults[index].fault;
+        self.flight.faults[index].ended = Some(Instant::now());
+        match fault.kind {
+            FaultKind::CameraFreeze
+            | FaultKind::NanFrames
+            | FaultKind::ConstantFrames { .. }
+            | FaultKind::Sigterm => {}
+            FaultKind::CameraDisconnect => {
+                if self.camera.is_none() {
+                    self.camera = Some(CameraPeer::open(
+                        &self.locator,
+                        &self.frame_key,
+                        &format!("{}/stats", self.prefix),
+                        self.stats.clone(),
+                        self.session_start,
+                    )?);
+                }
+            }
+            FaultKind::MavlinkLoss { .. } => self.autopilot.faults.set_loss(0.0),
+            FaultKind::AutopilotReboot => {
+                self.autopilot
+                    .faults
+                    .rebooting
+                    .store(false, Ordering::Release);
+            }
+            FaultKind::ZenohFlood { .. } => {
+                if let Some(flood) = self.flight.flood.take() {
+                    self.flight.flood_messages += flood.stop()?;
+                }
+            }
+            FaultKind::ZenohPeerGone => {
+                if let Some((mut peer, count_file)) = self.flight.peer.take() {
+                    // SIGKILL: the peer vanishes without closing its session.
+                    let _ = peer.kill();
+                    let _ = peer.wait();
+                    self.flight.telemetry_peer_samples = std::fs::read_to_string(&count_file)
+                        .ok()
+                        .and_then(|text| text.trim().parse().ok());
+                    let _ = std::fs::remove_file(count_file);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Lifts every fault still in force; the first failure is returned after all are tried.
+    fn end_faults(&mut self) -> Result<(), FlightError> {
+        let mut first = None;
+        for index in 0..self.flight.faults.len() {
+            if self.flight.faults[index].active()
+                && let Err(e) = self.end_fault(index)
+            {
+                first.get_or_insert(e);
+            }
+        }
+        first.map_or(Ok(()), Err)
+    }
+
+    fn runtime_endpoint(&self) -> Result<String, FlightError> {
+        self.runtime_listener
+            .clone()
+            .ok_or_else(|| FlightError::Pilot("the runtime has no Zenoh listener".to_owned()))
+    }
+
+    fn start_telemetry_peer(&mut self) -> Result<(), FlightError> {
+        let endpoint = self.runtime_endpoint()?;
+        let program = self.options.peer_program.clone().ok_or_else(|| {
+            FlightError::Params("zenoh-peer-gone needs a peer program".to_owned())
+        })?;
+        let count_file = self.options.log_path.with_extension("peer-count");
+        let peer = Command::new(&program)
+            .arg("peer")
+            .arg("--connect")
+            .arg(&endpoint)
+            .arg("--key")
+            .arg(format!("{}/**", self.prefix))
+            .arg("--count-file")
+            .arg(&count_file)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .map_err(|e| FlightError::Pilot(format!("{}: {e}", program.display())))?;
+        self.flight.peer = Some((peer, count_file));
+        Ok(())
+    }
+
+    /// After an injected SIGTERM, records the runtime's exit once it is seen.
+    fn poll_termination(&mut self, limit: Duration) {
+        let Some(exit) = &self.flight.runtime_exit else {
+            return;
+        };
+        if exit.exited_wall_s.is_some() {
+            return;
+        }
+        let Some(status) = wait_exit(&mut self.child, limit) else {
+            return;
+        };
+        let exited_wall_s = self.wall_s(Instant::now());
+        let final_stats = read_stats(&self.stats_out);
+        if let Some(exit) = &mut self.flight.runtime_exit {
+            exit.exited_wall_s = Some(exited_wall_s);
+            exit.exit_code = status.code();
+            exit.killed_by_signal = status.signal();
+            exit.final_stats = final_stats;
+        }
+    }
+
+    /// At the end of a flight with SIGTERM: waits (bounded) for the exit, then kills a
+    /// runtime that ignored the signal.
+    fn settle_termination(&mut self) {
+        if !self.terminated {
+            return;
+        }
+        self.poll_termination(STOP_LIMIT);
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+
+    /// Prepares the next flight: its faults pending, the autopilot's record empty.
+    fn reset_flight(&mut self) {
+        if let Err(e) = self.end_faults() {
+            self.deferred.get_or_insert(e);
+        }
+        self.settle_termination();
+        self.flight = FlightState {
+            faults: self
+                .options
+                .faults
+                .iter()
+                .map(|&fault| FaultState {
+                    fault,
+                    started: None,
+                    ended: None,
+                })
+                .collect(),
+            ..FlightState::default()
+        };
+    }
+}
+
+/// Lines in a log (its newline count, plus one for an unterminated last line).
+fn count_lines(text: &[u8]) -> u64 {
+    let newlines = text.iter().filter(|&&b| b == b'\n').count() as u64;
+    newlines + u64::from(text.last().is_some_and(|&b| b != b'\n'))
+}
+
+fn spawn_runtime(
+    options: &SitlOptions,
+    config_path: &Path,
+    stats_out: &Path,
+    append_log: bool,
+) -> Result<Child, FlightError> {
+    let log = OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append_log)
+        .truncate(!append_log)
+        .open(&options.log_path)
+        .map_err(|e| FlightError::Pilot(format!("{}: {e}", options.log_path.display())))?;
+    let _ = std::fs::remove_file(stats_out);
+    Command::new(&options.onboard_binary)
+        .arg("-c")
+        .arg(config_path)
+        .arg("--stats-out")
+        .arg(stats_out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .map_err(|e| FlightError::Pilot(format!("{}: {e}", options.onboard_binary.display())))
 }
 
 impl Pilot for SitlPilot {
     /// The runtime's planner cannot be reset from outside; the warm-up ticks settle it.
     fn begin_flight(&mut self) {
-        self.epoch = None;
-        self.autopilot.take_latest();
+        self.reset_flight();
+        self.autopilot.begin_flight();
     }
 
     fn command(&mut self, t_s: f64) -> Result<Option<VelocityCommand>, FlightError> {
+        if let Some(e) = self.deferred.take() {
+            return Err(e);
+        }
+        if self.flight.epoch.is_none() && self.terminated {
+            self.restart()?;
+            self.autopilot.begin_flight();
+        }
         let now = Instant::now();
-        let (epoch, epoch_t_s) = *self.epoch.get_or_insert((now, t_s));
+        let (epoch, epoch_t_s) = *self.flight.epoch.get_or_insert((now, t_s));
         let due = epoch + Duration::from_secs_f64((t_s - epoch_t_s).max(0.0));
         if let Some(wait) = due.checked_duration_since(now) {
             std::thread::sleep(wait);
         }
+        self.update_faults(t_s)?;
+        self.poll_termination(Duration::ZERO);
         self.check_alive()?;
-        Ok(self.autopilot.take_latest())
+        let taken = Instant::now();
+        let (command, last_accepted) = {
+            let mut book = lock(&self.autopilot.book);
+            (book.pending.take(), book.last_accepted)
+        };
+        self.flight.ticks.push(TickEvent {
+            t_s,
+            wall_s: self.wall_s(taken),
+            setpoint_frd_mps: command.map(|c| [c.forward_mps, c.right_mps, c.down_mps]),
+            setpoint_age_s: last_accepted.map(|at| seconds_between(at, taken)),
+        });
+        Ok(command)
     }
 
     fn observe(&mut self, _t_s: f64, frame: &RenderedFrame) -> Result<(), FlightError> {
-        self.publish(frame)
+        match self.camera_effect() {
+            CameraEffect::Silent => return Ok(()),
+            CameraEffect::Normal => self.publish(&frame.image.view())?,
+            effect => {
+                let mut image = std::mem::take(&mut self.scratch);
+                image.assign(&frame.image);
+                if let CameraEffect::Constant(value) = effect {
+                    image.fill(value);
+                } else {
+                    let (rows, cols) = image.dim();
+                    let (top, left) = (
+                        rows.saturating_sub(NAN_BLOCK_PX) / 2,
+                        cols.saturating_sub(NAN_BLOCK_PX) / 2,
+                    );
+                    image
+                        .slice_mut(s![
+                            top..(top + NAN_BLOCK_PX).min(rows),
+                            left..(left + NAN_BLOCK_PX).min(cols)
+                        ])
+                        .fill(f32::NAN);
+                }
+                let published = self.publish(&image.view());
+                self.scratch = image;
+                published?;
+            }
+        }
+        if self.camera.is_some() {
+            self.flight.frames_published += 1;
+        }
+        Ok(())
     }
 }
 
 impl Drop for SitlPilot {
     fn drop(&mut self) {
+        let _ = self.end_faults();
         if self.child.try_wait().ok().flatten().is_none() {
             let _ = self.stop_runtime();
         }
+        self.autopilot.stop();
+        self.monitor.stop();
+        if let Some(camera) = self.camera.take() {
+            camera.close();
+        }
+        let _ = std::fs::remove_file(&self.config_path);
     }
 }
 
@@ -402,4 +1377,57 @@ fn log_tail(path: &Path, bytes: u64) -> String {
         let _ = file.read_to_string(&mut text);
     }
     text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::onboard::wire::decode_frame_into;
+
+    #[test]
+    fn the_flood_frames_are_refused_by_the_runtime_decoder() {
+        let (wrong_size, truncated) = malformed_frames((288, 384));
+        let mut image = Array2::zeros((288, 384));
+        assert!(decode_frame_into(&wrong_size, &mut image.view_mut()).is_err());
+        assert!(decode_frame_into(&truncated, &mut image.view_mut()).is_err());
+        // Both carry the frame magic, so they reach the size checks rather than the first byte.
+        assert_eq!(&wrong_size[..4], b"ANFR");
+        assert_eq!(&truncated[..4], b"ANFR");
+    }
+
+    #[test]
+    fn log_lines_count_an_unterminated_last_line() {
+        assert_eq!(count_lines(b""), 0);
+        assert_eq!(count_lines(b"a\nb\n"), 2);
+        assert_eq!(count_lines(b"a\nb"), 2);
+    }
+
+    #[test]
+    fn loss_draws_follow_the_seed_and_the_fraction() {
+        let faults = LinkFaults::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        assert!(
+            !(0..1000).any(|_| faults.loses(&mut rng)),
+            "no loss by default"
+        );
+        faults.set_loss(0.3);
+        let draws = |seed| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            (0..10_000)
+                .map(|_| faults.loses(&mut rng))
+                .collect::<Vec<_>>()
+        };
+        let lost = draws(7).iter().filter(|&&l| l).count();
+        // Binomial(10 000, 0.3): sd 46, so ±200 is over 4 sd.
+        assert!((2800..3200).contains(&lost), "{lost}");
+        assert_eq!(draws(7), draws(7));
+        assert_ne!(draws(7), draws(8));
+    }
+
+    #[test]
+    fn resident_memory_of_this_process_is_read() {
+        let kib = resident_kib(std::process::id()).unwrap();
+        assert!(kib > 100, "{kib} KiB");
+        assert_eq!(resident_kib(0), None);
+    }
 }

@@ -251,8 +251,12 @@ pub fn run_capture(
                 }
             }
             Err(e @ CameraError::Malformed { .. }) => {
-                health.malformed.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!("{e}; frame skipped");
+                let skipped = health.malformed.fetch_add(1, Ordering::Relaxed);
+                // A sender of garbage must not flood the log too: the first ten, then every
+                // power of two.
+                if skipped < 10 || skipped.is_power_of_two() {
+                    tracing::warn!("{e}; skipped");
+                }
             }
             Err(e) => {
                 tracing::error!("{e}; reopening");
