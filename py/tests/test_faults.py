@@ -16,6 +16,7 @@ cargo target folder.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -154,8 +155,7 @@ def fly(
 
 
 def intervals(setpoints: Iterable[Setpoint]) -> list[float]:
-    times = [s.wall_s for s in setpoints]
-    return [b - a for a, b in zip(times, times[1:], strict=False)]
+    return [b.wall_s - a.wall_s for a, b in itertools.pairwise(setpoints)]
 
 
 def p99(values: list[float]) -> float:
@@ -520,26 +520,14 @@ def test_sigterm_mid_flight_sends_zero_velocity_and_exits_cleanly(tmp_path: Path
 
 
 def test_bad_fault_specifications_are_refused_by_name(tmp_path: Path) -> None:
-    done = subprocess.run(
-        [
-            str(binary("asternav-sim")), "flight", "--sitl", "--scene",
-            str(open_hall(tmp_path / "hall.json")), "--fault", "mavlink-loss:1.5@2",
-        ],  # fmt: skip
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    scene = str(open_hall(tmp_path / "hall.json"))
+    sim = str(binary("asternav-sim"))
+    command = [sim, "flight", "--sitl", "--scene", scene, "--fault", "mavlink-loss:1.5@2"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
     assert "mavlink-loss:1.5@2" in done.stderr
     assert "outside 0-1" in done.stderr
-    done = subprocess.run(
-        [
-            str(binary("asternav-sim")), "flight", "--scene",
-            str(open_hall(tmp_path / "hall.json")), "--fault", "sigterm@1",
-        ],  # fmt: skip
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    command = [sim, "flight", "--scene", scene, "--fault", "sigterm@1"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=30)
     assert done.returncode == 1
     assert "--fault needs --sitl" in done.stderr

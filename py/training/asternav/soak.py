@@ -14,6 +14,7 @@ message of each window stands for that window.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import subprocess
@@ -68,10 +69,8 @@ def fly(options: SoakOptions, work: Path) -> dict[str, Any]:
     ):
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True)
         assert process.stdout is not None
-        flights = 0
-        for line in process.stdout:
+        for flights, line in enumerate(process.stdout, start=1):
             event = json.loads(line)
-            flights += 1
             bar.set_postfix_str(f"{flights} flights, last {event['scene']}: {event['outcome']}")
             bar.update(max(0, min(round(event["wall_s"]), bar.total) - bar.n))
         status = process.wait()
@@ -165,7 +164,7 @@ def setpoint_windows(
             for s in flight["sitl"]["setpoints"]
             if s["fate"] == "accepted"
         ]
-        for earlier, later in zip(times, times[1:], strict=False):
+        for earlier, later in itertools.pairwise(times):
             intervals.setdefault(int(later // window_s), []).append(later - earlier)
     return [
         {
@@ -226,6 +225,7 @@ def summarise(record: dict[str, Any], window_s: float) -> dict[str, Any]:
 
 def markdown(result: dict[str, Any]) -> str:
     """The soak's figures as a short report."""
+    outcomes = ", ".join(f"{count} {kind}" for kind, count in result["outcomes"].items())
     lines = [
         f"# Soak: {result['minutes']:.1f} min of SITL flight ({result['backend']})",
         "",
@@ -241,7 +241,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"- Setpoints accepted: {result['setpoints']} ({result['setpoint_rate_hz']:.1f}/s).",
         f"- Runtime log: {result['log_bytes']} bytes, {result['log_lines']} lines "
         f"({result['log_bytes_per_min']:.0f} bytes/min).",
-        f"- Flights: {result['flights']} ({', '.join(f'{v} {k}' for k, v in result['outcomes'].items())}).",
+        f"- Flights: {result['flights']} ({outcomes}).",
         "",
         "| window | p50 ms | p99 ms | setpoint p99 interval ms | late setpoints |",
         "|---|---|---|---|---|",

@@ -308,14 +308,13 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
     let budget = args.duration.map(Duration::from_secs_f64);
     let mut round: u32 = 0;
     'rounds: loop {
-        for index in 0..reports.len() {
+        for report in &mut reports {
             let runs = if budget.is_some() { 1 } else { args.runs };
             for run in 0..runs {
                 if budget.is_some_and(|budget| started.elapsed() >= budget) {
                     break 'rounds;
                 }
                 let run = round + run;
-                let report = &mut reports[index];
                 let seed = args.seed.wrapping_add(u64::from(run));
                 let record = fly(&report.scene, &mut renderer, pilot.pilot(), &params, seed)
                     .with_context(|| format!("{}: flight {run} (seed {seed})", report.name))?;

@@ -20,47 +20,36 @@
 //! session ([`SitlSessionLog`]) the pilot samples the runtime's resident memory and keeps
 //! every `<prefix>/stats` message, for soak runs.
 
+mod peers;
+
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom};
-use std::net::{TcpListener, UdpSocket};
+use std::net::TcpListener;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
-use std::thread::JoinHandle;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
-use mavlink::{Connectable, MavConnection, MavHeader, UdpConfig, UdpMode};
 use ndarray::{Array2, ArrayView2, s};
-use rand::{Rng, RngCore, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use zenoh::Wait;
-use zenoh::qos::CongestionControl;
 
+use self::peers::{Autopilot, CameraPeer, Flood, Monitor, lock};
 use super::faults::{Fault, FaultKind};
 use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;
 use crate::onboard::config::{CameraSource, OnboardConfig};
-use crate::onboard::mavlink_link::{CopterMode, SETPOINT_FRAME};
-use crate::onboard::telemetry::open_session;
 use crate::onboard::wire::{FrameEncoding, FrameHeader, encode_frame};
 use crate::planner::VelocityCommand;
 
-/// ArduCopter's system and autopilot component ids.
-const AUTOPILOT_SYSTEM: u8 = 1;
-const AUTOPILOT_COMPONENT: u8 = 1;
-const HEARTBEAT_PERIOD: Duration = Duration::from_millis(500);
 const READY_POLL: Duration = Duration::from_millis(50);
 /// Longest wait for the runtime to exit after SIGINT or SIGTERM.
 const STOP_LIMIT: Duration = Duration::from_secs(10);
 /// `nan-frames` spoils a block this many pixels square at the centre: a small blemish
 /// that the runtime must catch as surely as a whole frame of NaN.
 const NAN_BLOCK_PX: usize = 8;
-/// Most flood messages sent in one burst when the flood thread falls behind its rate.
-const FLOOD_BURST: u64 = 50;
 
 /// Where the runtime is, how long it may take to come up, and what goes wrong.
 #[derive(Debug, Clone)]
@@ -216,384 +205,12 @@ pub struct SitlSessionLog {
     pub log_lines: u64,
 }
 
-fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
-    mutex.lock().unwrap_or_else(PoisonError::into_inner)
-}
-
 /// Seconds from `earlier` to `later`, negative when `later` comes first.
 fn seconds_between(earlier: Instant, later: Instant) -> f64 {
     match later.checked_duration_since(earlier) {
         Some(after) => after.as_secs_f64(),
         None => -earlier.duration_since(later).as_secs_f64(),
     }
-}
-
-/// Faults of the MAVLink link, set by the pilot and read by the autopilot's threads.
-#[derive(Debug, Default)]
-struct LinkFaults {
-    /// The datagram loss probability, as f64 bits (0 = no loss).
-    loss_bits: AtomicU64,
-    rebooting: AtomicBool,
-}
-
-impl LinkFaults {
-    fn loss(&self) -> f64 {
-        f64::from_bits(self.loss_bits.load(Ordering::Acquire))
-    }
-
-    fn set_loss(&self, fraction: f64) {
-        self.loss_bits.store(fraction.to_bits(), Ordering::Release);
-    }
-
-    /// Whether the next datagram is lost.
-    fn loses(&self, rng: &mut ChaCha8Rng) -> bool {
-        let loss = self.loss();
-        loss > 0.0 && rng.random::<f64>() < loss
-    }
-}
-
-/// What the autopilot has seen, shared between its threads and the pilot.
-#[derive(Debug, Default)]
-struct AutopilotBook {
-    /// The newest accepted setpoint not yet taken by a tick.
-    pending: Option<VelocityCommand>,
-    last_accepted: Option<Instant>,
-    arrivals: Vec<(Instant, [f32; 3], SetpointFate)>,
-    accepted_total: u64,
-    heartbeats: u64,
-    heartbeats_lost: u64,
-}
-
-/// The simulated autopilot: heartbeats, and the setpoints the runtime sent.
-struct Autopilot {
-    book: Arc<Mutex<AutopilotBook>>,
-    faults: Arc<LinkFaults>,
-    running: Arc<AtomicBool>,
-    threads: Vec<JoinHandle<()>>,
-}
-
-impl Autopilot {
-    /// Binds a loopback UDP port and starts heartbeating to whoever talks to it; `seed`
-    /// decides which datagrams an injected loss drops.
-    fn start(seed: u64) -> Result<(Self, u16), FlightError> {
-        let io =
-            |what: &str, e: std::io::Error| FlightError::Pilot(format!("autopilot {what}: {e}"));
-        let socket = UdpSocket::bind("127.0.0.1:0").map_err(|e| io("bind", e))?;
-        let port = socket.local_addr().map_err(|e| io("address", e))?.port();
-        let connection = UdpConfig::from_socket(socket, UdpMode::Udpin)
-            .map_err(|e| io("socket", e))?
-            .read_timeout(Duration::from_millis(50))
-            .connect::<MavMessage>()
-            .map_err(|e| io("connect", e))?;
-        let connection = Arc::new(connection);
-        let book = Arc::new(Mutex::new(AutopilotBook::default()));
-        let faults = Arc::new(LinkFaults::default());
-        let running = Arc::new(AtomicBool::new(true));
-        let header = MavHeader {
-            system_id: u32::from(AUTOPILOT_SYSTEM),
-            component_id: AUTOPILOT_COMPONENT,
-            sequence: 0,
-        };
-        let heartbeat = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-            custom_mode: CopterMode::Guided.custom_mode(),
-            mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-            autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-            base_mode: apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                | apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
-            system_status: apm::MavState::MAV_STATE_ACTIVE,
-            mavlink_version: 3,
-        });
-        let beat = {
-            let (connection, book, faults, running) = (
-                connection.clone(),
-                book.clone(),
-                faults.clone(),
-                running.clone(),
-            );
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            std::thread::spawn(move || {
-                while running.load(Ordering::Acquire) {
-                    if !faults.rebooting.load(Ordering::Acquire) {
-                        let lost = faults.loses(&mut rng);
-                        if !lost {
-                            // Nothing is sent until the runtime's first datagram names the peer.
-                            let _ = connection.send(&header, &heartbeat);
-                        }
-                        let mut book = lock(&book);
-                        book.heartbeats += 1;
-                        book.heartbeats_lost += u64::from(lost);
-                    }
-                    std::thread::sleep(HEARTBEAT_PERIOD);
-                }
-            })
-        };
-        let listen = {
-            let (book, faults, running) = (book.clone(), faults.clone(), running.clone());
-            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(1));
-            std::thread::spawn(move || {
-                while running.load(Ordering::Acquire) {
-                    let Ok((_, message)) = connection.recv() else {
-                        continue;
-                    };
-                    // Every datagram runs the loss lottery, heartbeats included.
-                    let lost = faults.loses(&mut rng);
-                    let MavMessage::SET_POSITION_TARGET_LOCAL_NED(setpoint) = message else {
-                        continue;
-                    };
-                    if setpoint.coordinate_frame != SETPOINT_FRAME {
-                        continue;
-                    }
-                    let now = Instant::now();
-                    let fate = if lost {
-                        SetpointFate::Lost
-                    } else if faults.rebooting.load(Ordering::Acquire) {
-                        SetpointFate::Ignored
-                    } else {
-                        SetpointFate::Accepted
-                    };
-                    let mut book = lock(&book);
-                    book.arrivals
-                        .push((now, [setpoint.vx, setpoint.vy, setpoint.vz], fate));
-                    if fate == SetpointFate::Accepted {
-                        book.pending = Some(VelocityCommand {
-                            forward_mps: setpoint.vx,
-                            right_mps: setpoint.vy,
-                            down_mps: setpoint.vz,
-                        });
-                        book.last_accepted = Some(now);
-                        book.accepted_total += 1;
-                    }
-                }
-            })
-        };
-        Ok((
-            Self {
-                book,
-                faults,
-                running,
-                threads: vec![beat, listen],
-            },
-            port,
-        ))
-    }
-
-    /// Forgets everything of the previous flight but the session total.
-    fn begin_flight(&self) {
-        let mut book = lock(&self.book);
-        book.pending = None;
-        book.last_accepted = None;
-        book.arrivals.clear();
-        book.heartbeats = 0;
-        book.heartbeats_lost = 0;
-    }
-
-    fn stop(&mut self) {
-        self.running.store(false, Ordering::Release);
-        for thread in self.threads.drain(..) {
-            let _ = thread.join();
-        }
-    }
-}
-
-/// The simulator's Zenoh peer: it listens where the runtime connects, publishes the camera's
-/// frames and keeps the runtime's stats.
-struct CameraPeer {
-    session: Arc<zenoh::Session>,
-    publisher: zenoh::pubsub::Publisher<'static>,
-    stats_subscriber: zenoh::pubsub::Subscriber<()>,
-}
-
-impl CameraPeer {
-    fn open(
-        locator: &str,
-        frame_key: &str,
-        stats_key: &str,
-        stats: Arc<Mutex<Vec<StatsSample>>>,
-        session_start: Instant,
-    ) -> Result<Self, FlightError> {
-        let session = open_session(&[locator.to_owned()], &[]).map_err(FlightError::Pilot)?;
-        let publisher = session
-            .declare_publisher(frame_key.to_owned())
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(|e| FlightError::Pilot(format!("declaring {frame_key}: {e}")))?;
-        let stats_subscriber = session
-            .declare_subscriber(stats_key.to_owned())
-            .callback(move |sample| {
-                let payload = sample.payload().to_bytes();
-                if let Ok(value) = serde_json::from_slice(&payload) {
-                    lock(&stats).push(StatsSample {
-                        session_s: session_start.elapsed().as_secs_f64(),
-                        stats: value,
-                    });
-                }
-            })
-            .wait()
-            .map_err(|e| FlightError::Pilot(format!("subscribing to {stats_key}: {e}")))?;
-        Ok(Self {
-            session,
-            publisher,
-            stats_subscriber,
-        })
-    }
-
-    /// Closes the session: to the runtime, its camera peer is gone.
-    fn close(self) {
-        let Self {
-            session,
-            publisher,
-            stats_subscriber,
-        } = self;
-        drop(publisher);
-        drop(stats_subscriber);
-        if let Err(e) = session.close().wait() {
-            tracing::warn!("closing the simulator's Zenoh session: {e}");
-        }
-    }
-}
-
-/// Samples the runtime's resident memory in the background.
-struct Monitor {
-    pid: Arc<AtomicU32>,
-    rss: Arc<Mutex<Vec<RssSample>>>,
-    running: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl Monitor {
-    fn start(period: Duration, session_start: Instant) -> Self {
-        let pid = Arc::new(AtomicU32::new(0));
-        let rss = Arc::new(Mutex::new(Vec::new()));
-        let running = Arc::new(AtomicBool::new(true));
-        let thread = {
-            let (pid, rss, running) = (pid.clone(), rss.clone(), running.clone());
-            std::thread::spawn(move || {
-                let mut next = Instant::now();
-                while running.load(Ordering::Acquire) {
-                    if Instant::now() >= next {
-                        next += period;
-                        let process = pid.load(Ordering::Acquire);
-                        if let Some(rss_kib) = resident_kib(process) {
-                            lock(&rss).push(RssSample {
-                                session_s: session_start.elapsed().as_secs_f64(),
-                                pid: process,
-                                rss_kib,
-                            });
-                        }
-                    }
-                    std::thread::sleep(Duration::from_millis(50).min(period));
-                }
-            })
-        };
-        Self {
-            pid,
-            rss,
-            running,
-            thread: Some(thread),
-        }
-    }
-
-    fn stop(&mut self) {
-        self.running.store(false, Ordering::Release);
-        if let Some(thread) = self.thread.take() {
-            let _ = thread.join();
-        }
-    }
-}
-
-/// `VmRSS` of a live process, KiB.
-fn resident_kib(pid: u32) -> Option<u64> {
-    if pid == 0 {
-        return None;
-    }
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|line| line.starts_with("VmRSS:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
-}
-
-/// A second Zenoh peer publishing garbage on the camera key.
-struct Flood {
-    running: Arc<AtomicBool>,
-    thread: JoinHandle<Result<u64, String>>,
-}
-
-impl Flood {
-    /// Starts the flood's thread, which connects its own session (so the flight's ticks,
-    /// and the camera's frames, never wait for it) and publishes until stopped.
-    fn start(endpoint: String, key: String, rate_hz: f64, seed: u64, size: (usize, usize)) -> Self {
-        let running = Arc::new(AtomicBool::new(true));
-        let thread = {
-            let running = running.clone();
-            std::thread::spawn(move || {
-                let session = open_session(&[], &[endpoint])?;
-                let publisher = session
-                    .declare_publisher(key.clone())
-                    .congestion_control(CongestionControl::Drop)
-                    .wait()
-                    .map_err(|e| format!("declaring {key}: {e}"))?;
-                let (wrong_size, truncated) = malformed_frames(size);
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                let mut noise = Vec::new();
-                let started = Instant::now();
-                let mut sent = 0_u64;
-                while running.load(Ordering::Acquire) {
-                    let due = (started.elapsed().as_secs_f64() * rate_hz) as u64;
-                    for _ in 0..due.saturating_sub(sent).min(FLOOD_BURST) {
-                        let payload = match sent % 3 {
-                            0 => {
-                                noise.resize(rng.random_range(1..=256), 0);
-                                rng.fill_bytes(&mut noise);
-                                noise.as_slice()
-                            }
-                            1 => wrong_size.as_slice(),
-                            _ => truncated.as_slice(),
-                        };
-                        let _ = publisher.put(payload).wait();
-                        sent += 1;
-                    }
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                drop(publisher);
-                let _ = session.close().wait();
-                Ok(sent)
-            })
-        };
-        Self { running, thread }
-    }
-
-    /// Stops the flood; returns how many messages it published.
-    fn stop(self) -> Result<u64, FlightError> {
-        self.running.store(false, Ordering::Release);
-        match self.thread.join() {
-            Ok(result) => result.map_err(|e| FlightError::Pilot(format!("zenoh-flood: {e}"))),
-            Err(_) => Err(FlightError::Pilot(
-                "the zenoh-flood thread panicked".to_owned(),
-            )),
-        }
-    }
-}
-
-/// Two `ANFR` messages the runtime must skip: a well-formed frame of the wrong size, and a
-/// header of the right size whose pixels are cut short.
-fn malformed_frames(size: (usize, usize)) -> (Vec<u8>, Vec<u8>) {
-    let header = FrameHeader {
-        width: 4,
-        height: 3,
-        encoding: FrameEncoding::F32,
-        sequence: 1,
-        capture_time_unix_ns: 0,
-    };
-    let mut wrong_size = Vec::new();
-    encode_frame(
-        &header,
-        &Array2::<f32>::zeros((3, 4)).view(),
-        &mut wrong_size,
-    );
-    let mut truncated = wrong_size.clone();
-    // Width and height sit at bytes 8 and 10 of the header (docs/telemetry.md).
-    truncated[8..10].copy_from_slice(&(size.1 as u16).to_le_bytes());
-    truncated[10..12].copy_from_slice(&(size.0 as u16).to_le_bytes());
-    (wrong_size, truncated)
 }
 
 /// A fault of the current flight and when it was in force.
@@ -1382,52 +999,11 @@ fn log_tail(path: &Path, bytes: u64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::onboard::wire::decode_frame_into;
-
-    #[test]
-    fn the_flood_frames_are_refused_by_the_runtime_decoder() {
-        let (wrong_size, truncated) = malformed_frames((288, 384));
-        let mut image = Array2::zeros((288, 384));
-        assert!(decode_frame_into(&wrong_size, &mut image.view_mut()).is_err());
-        assert!(decode_frame_into(&truncated, &mut image.view_mut()).is_err());
-        // Both carry the frame magic, so they reach the size checks rather than the first byte.
-        assert_eq!(&wrong_size[..4], b"ANFR");
-        assert_eq!(&truncated[..4], b"ANFR");
-    }
 
     #[test]
     fn log_lines_count_an_unterminated_last_line() {
         assert_eq!(count_lines(b""), 0);
         assert_eq!(count_lines(b"a\nb\n"), 2);
         assert_eq!(count_lines(b"a\nb"), 2);
-    }
-
-    #[test]
-    fn loss_draws_follow_the_seed_and_the_fraction() {
-        let faults = LinkFaults::default();
-        let mut rng = ChaCha8Rng::seed_from_u64(7);
-        assert!(
-            !(0..1000).any(|_| faults.loses(&mut rng)),
-            "no loss by default"
-        );
-        faults.set_loss(0.3);
-        let draws = |seed| {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            (0..10_000)
-                .map(|_| faults.loses(&mut rng))
-                .collect::<Vec<_>>()
-        };
-        let lost = draws(7).iter().filter(|&&l| l).count();
-        // Binomial(10 000, 0.3): sd 46, so ±200 is over 4 sd.
-        assert!((2800..3200).contains(&lost), "{lost}");
-        assert_eq!(draws(7), draws(7));
-        assert_ne!(draws(7), draws(8));
-    }
-
-    #[test]
-    fn resident_memory_of_this_process_is_read() {
-        let kib = resident_kib(std::process::id()).unwrap();
-        assert!(kib > 100, "{kib} KiB");
-        assert_eq!(resident_kib(0), None);
     }
 }
