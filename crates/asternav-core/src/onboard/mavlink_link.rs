@@ -468,9 +468,13 @@ pub enum ReadOutcome {
     Idle,
     /// A malformed frame or an empty datagram, skipped and counted.
     Skipped,
-    /// A frame that signing refused, counted; `first` for the first of its kind, which the
-    /// receiver logs.
-    Refused { refused: Refused, first: bool },
+    /// A frame that signing refused, counted.
+    Refused {
+        /// The frame and why.
+        refused: Refused,
+        /// The first refusal of its kind, which the receiver logs.
+        first: bool,
+    },
     /// The read failed (counted): the receiver logs it and pauses before reading again.
     Failed(io::Error),
 }
@@ -698,9 +702,13 @@ pub enum Refusal {
 /// A frame that signing refused, and whose it was.
 #[derive(Debug, Clone, Copy)]
 pub struct Refused {
+    /// Why.
     pub refusal: Refusal,
+    /// The sender's system id.
     pub system_id: u32,
+    /// The sender's component id.
     pub component_id: u8,
+    /// The refused message's id.
     pub message_id: u32,
 }
 
@@ -1462,9 +1470,9 @@ mod tests {
         let now = Instant::now();
         let mut tracker = LinkTracker::new(1, 1);
         let eof = || Err(MessageReadError::Io(io::ErrorKind::UnexpectedEof.into()));
-        let parse = Err(MessageReadError::Parse(
-            mavlink::error::ParserError::UnknownMessage { id: 9999 },
-        ));
+        let parse = Err(MessageReadError::Parse(ParserError::UnknownMessage {
+            id: 9999,
+        }));
         assert!(matches!(
             tracker.handle_read(parse, ReadMode::Serial, now),
             ReadOutcome::Skipped

@@ -104,6 +104,19 @@ pub fn open_session(config: &TelemetryConfig) -> Result<Arc<zenoh::Session>, Str
     }
 }
 
+/// A plain peer session with only these endpoints and no TLS: the simulator's camera,
+/// flood and subscriber peers.
+pub fn open_peer_session(
+    listen: &[String],
+    connect: &[String],
+) -> Result<Arc<zenoh::Session>, String> {
+    open_session(&TelemetryConfig {
+        listen: listen.to_vec(),
+        connect: connect.to_vec(),
+        ..TelemetryConfig::default()
+    })
+}
+
 /// The newest depth map and its stamp, for `<prefix>/depth`.
 #[derive(Debug, Clone)]
 pub struct DepthSnapshot {

@@ -15,12 +15,14 @@
 //! - [`flight`] owns one closed-loop flight and its outcome, driving any [`flight::Pilot`]:
 //!   the runtime's perception in this process (`inprocess`) or the unmodified
 //!   `asternav-onboard` over Zenoh and MAVLink (`sitl`), both with the `onboard` feature.
+//! - [`faults`] owns the faults a software-in-the-loop flight can inject, and their text form.
 //!
 //! Frame: the world frame has x forward along the course, y left and z up, in metres;
 //! z = 0 is the floor, on which poles and trunks stand.
 
 use std::path::PathBuf;
 
+pub mod faults;
 pub mod flight;
 mod geometry;
 #[cfg(feature = "onboard")]
