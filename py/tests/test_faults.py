@@ -382,11 +382,17 @@ def test_slow_inference_drops_frames_but_setpoints_stay_on_time(
 ) -> None:
     iterations = max(1, round(0.09 / loop_cost_s))
     model = slow_model(tmp_path / "slow.onnx", iterations=iterations)
+    # A re-sent plan is as old as its frame: up to a frame period plus two inferences, more
+    # on a loaded machine. This test is about setpoint timing, so the stale-plan limit
+    # (the stall test's subject) is set well above that.
     run = fly(
         tmp_path,
         max_time_s=6.0,
         backend="asternet",
-        sections={"perception": {"model": str(model), "require_bank_match": True}},
+        sections={
+            "perception": {"model": str(model), "require_bank_match": True},
+            "control": {"perception_timeout_s": 0.4},
+        },
     )
     stats = run.session["final_stats"]
     inference_ms = stats["latency_ms"]["inference"]["p50"]

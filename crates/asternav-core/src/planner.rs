@@ -22,6 +22,12 @@
 //! central window nearer than `brake_distance_m`, the forward speed is zero: it hovers and
 //! dodges only.
 //!
+//! The view is narrow (±11° across with the default camera), so obstacles leave it long
+//! before they are passed. The planner remembers what it saw nearer than `memory_range_m`
+//! for `memory_s`, moved by its own commands ([`memory`]), and caps the lateral speed
+//! toward a remembered obstacle beside the vehicle so that it stops `side_clearance_m`
+//! short of it.
+//!
 //! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
 //! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
 //! clamped (keeping its direction), low-pass filtered and rate limited, in that order, so
@@ -32,6 +38,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthMap;
 use crate::optics::Camera;
+use memory::{MAX_SAMPLES_PER_FRAME, ObstacleMemory, SIDE_LOOKAHEAD_S};
 
 /// Why the planner refused a configuration or an input.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -122,6 +129,18 @@ impl Intrinsics {
         ]
     }
 
+    /// Whether a point in the camera frame projects into the image (in front of the camera,
+    /// within the pixel grid's outer edges).
+    pub fn sees(&self, [x, y, z]: [f64; 3]) -> bool {
+        if z <= 0.0 {
+            return false;
+        }
+        let column = self.cx_px + self.fx_px * x / z;
+        let row = self.cy_px + self.fy_px * y / z;
+        (-0.5..self.width_px as f64 - 0.5).contains(&column)
+            && (-0.5..self.height_px as f64 - 0.5).contains(&row)
+    }
+
     /// Checks for positive focal lengths and a non-empty, finite image.
     ///
     /// # Errors
@@ -196,6 +215,19 @@ pub struct PlannerConfig {
     /// than this stops the forward motion (hover and dodge only), m, (0, foreground_depth_m].
     /// The default 0.4 m is about two of the paper's 210 mm drones.
     pub brake_distance_m: f64,
+    /// How long an obstacle that left the view is remembered, s, [0, 30]; 0 turns the
+    /// memory off. Dead reckoning on the planner's own commands drifts with time, and the
+    /// default 3 s covers passing an obstacle seen at 1.5 m at the 0.5 m/s cruise.
+    pub memory_s: f64,
+    /// Points seen nearer than this (depth; DoG foreground counts as at Z_F) are
+    /// remembered, m, (0, 20]. It must lie below the depth network's far limit (2.5 m for
+    /// the shipped model, which reads open space as that far), or open space is remembered
+    /// as a wall.
+    pub memory_range_m: f64,
+    /// Lateral clearance kept from a remembered obstacle beside the vehicle, m, [0, 5]:
+    /// the 210 mm drone's radius plus a margin for the dead reckoning. It is also the
+    /// height band within which a remembered point counts as beside the vehicle.
+    pub side_clearance_m: f64,
 }
 
 impl Default for PlannerConfig {
@@ -215,6 +247,9 @@ impl Default for PlannerConfig {
             central_window_fraction: 0.4,
             blocked_speed_fraction: 0.25,
             brake_distance_m: 0.4,
+            memory_s: 3.0,
+            memory_range_m: 2.0,
+            side_clearance_m: 0.3,
         }
     }
 }
@@ -344,6 +379,19 @@ impl PlannerConfig {
                 Open(0.0),
                 Closed(self.foreground_depth_m),
             ),
+            ("memory_s", self.memory_s, Closed(0.0), Closed(30.0)),
+            (
+                "memory_range_m",
+                self.memory_range_m,
+                Open(0.0),
+                Closed(20.0),
+            ),
+            (
+                "side_clearance_m",
+                self.side_clearance_m,
+                Closed(0.0),
+                Closed(5.0),
+            ),
         ];
         // NaN fails every comparison, so it is reported like any other out-of-range value.
         for (name, value, low, high) in checks {
@@ -432,6 +480,8 @@ struct Scene {
     nearest_m: Option<f64>,
     /// Forward speed zero: the centre is blocked with no free space, or blocked too near.
     brake: bool,
+    /// Largest lateral speeds (left, right) that the remembered obstacles allow, m/s.
+    lateral_limits_mps: (f64, f64),
 }
 
 /// The cautious depth of a valid pixel (depth finite and > 0, sigma finite and ≥ 0), m;
@@ -460,6 +510,16 @@ pub struct Planner {
     stack: Vec<usize>,
     /// The last command, FRD m/s.
     previous_frd: [f64; 3],
+    /// Obstacles seen in recent frames, in the newest frame's camera frame.
+    memory: ObstacleMemory,
+    /// Every `memory_step`-th row and column is remembered.
+    memory_step: usize,
+}
+
+/// The sampling step of the memory's grid: at most [`MAX_SAMPLES_PER_FRAME`] pixels.
+fn memory_step(width_px: usize, height_px: usize) -> usize {
+    let pixels = (width_px * height_px) as f64;
+    ((pixels / MAX_SAMPLES_PER_FRAME as f64).sqrt().ceil() as usize).max(1)
 }
 
 /// The centred `fraction` of `0..len`, at least one element.
@@ -488,6 +548,8 @@ impl Planner {
             labels: Vec::new(),
             stack: Vec::new(),
             previous_frd: [0.0; 3],
+            memory: ObstacleMemory::default(),
+            memory_step: memory_step(intrinsics.width_px, intrinsics.height_px),
             config,
             intrinsics,
         })
@@ -503,10 +565,16 @@ impl Planner {
         &self.intrinsics
     }
 
-    /// Forgets the smoothing and rate-limit state: the next command ramps up from hover, as
-    /// after a fail-safe hold.
+    /// Forgets the smoothing and rate-limit state, so the next command ramps up from hover,
+    /// and the remembered obstacles, whose dead reckoning a fail-safe hold interrupts.
     pub fn reset(&mut self) {
         self.previous_frd = [0.0; 3];
+        self.memory.clear();
+    }
+
+    /// How many obstacle points the planner remembers.
+    pub fn remembered_points(&self) -> usize {
+        self.memory.len()
     }
 
     /// Plans one frame, `dt_s` after the previous one. Invalid pixels (depth 0 or negative,
@@ -523,17 +591,19 @@ impl Planner {
                 format!("must be finite and > 0, got {dt_s}"),
             ));
         }
-        let scene = match input {
+        match input {
             PlannerInput::Depth(map) => {
                 self.check_size("depth_m", map.depth_m.dim())?;
                 self.check_size("sigma_m", map.sigma_m.dim())?;
-                self.depth_scene(map)
             }
-            PlannerInput::Foreground(mask) => {
-                self.check_size("foreground", mask.dim())?;
-                self.foreground_scene(&mask)
-            }
+            PlannerInput::Foreground(mask) => self.check_size("foreground", mask.dim())?,
+        }
+        let lateral_limits_mps = self.recall(input, f64::from(dt_s));
+        let mut scene = match input {
+            PlannerInput::Depth(map) => self.depth_scene(map),
+            PlannerInput::Foreground(mask) => self.foreground_scene(&mask),
         };
+        scene.lateral_limits_mps = lateral_limits_mps;
         let target = self.target(&scene);
         let command = self.smooth_and_limit(target, f64::from(dt_s));
         let pixels = self.intrinsics.width_px * self.intrinsics.height_px;
@@ -581,6 +651,46 @@ impl Planner {
         (right / config.max_lateral_mps).max(down / config.max_vertical_mps)
     }
 
+    /// Moves the remembered obstacles by the last command over `dt_s`, forgets the expired
+    /// ones and those this frame sees, takes the lateral speed limits from the rest, then
+    /// remembers this frame's near points. Returns the limits (left, right), m/s.
+    fn recall(&mut self, input: PlannerInput<'_>, dt_s: f64) -> (f64, f64) {
+        let config = &self.config;
+        if config.memory_s == 0.0 {
+            return (f64::INFINITY, f64::INFINITY);
+        }
+        let [forward, right, down] = self.previous_frd;
+        let moved = [right * dt_s, down * dt_s, forward * dt_s];
+        let intrinsics = &self.intrinsics;
+        self.memory
+            .advance(moved, dt_s, config.memory_s, |p| intrinsics.sees(p));
+        let ahead_m = config.forward_speed_mps * SIDE_LOOKAHEAD_S;
+        let limits = self
+            .memory
+            .side_gaps(config.side_clearance_m, ahead_m)
+            .speed_limits_mps(config.side_clearance_m);
+        let step = self.memory_step;
+        let (height, width) = (intrinsics.height_px, intrinsics.width_px);
+        for row in (step / 2..height).step_by(step) {
+            for column in (step / 2..width).step_by(step) {
+                let depth_m = match input {
+                    PlannerInput::Depth(map) => {
+                        let depth_m = f64::from(map.depth_m[[row, column]]);
+                        (depth_m.is_finite() && depth_m > 0.0).then_some(depth_m)
+                    }
+                    PlannerInput::Foreground(mask) => {
+                        mask[[row, column]].then_some(config.foreground_depth_m)
+                    }
+                };
+                if let Some(depth_m) = depth_m.filter(|&z| z < config.memory_range_m) {
+                    let point = intrinsics.back_project(column as f64, row as f64, depth_m);
+                    self.memory.remember(point);
+                }
+            }
+        }
+        limits
+    }
+
     fn depth_scene(&mut self, map: &DepthMap) -> Scene {
         let config = &self.config;
         let mut scene = Scene {
@@ -589,6 +699,7 @@ impl Planner {
             dodge: [0.0; 2],
             nearest_m: None,
             brake: false,
+            lateral_limits_mps: (f64::INFINITY, f64::INFINITY),
         };
         let mut free_pixels = 0usize;
         let mut nearest_central_m = f64::INFINITY;
@@ -658,6 +769,7 @@ impl Planner {
             dodge: [0.0; 2],
             nearest_m: None,
             brake: false,
+            lateral_limits_mps: (f64::INFINITY, f64::INFINITY),
         };
         // PeAR steers only when the way ahead is blocked.
         if self.is_blocked(central_pixels) {
@@ -777,7 +889,8 @@ impl Planner {
         let share = self.limit_share(scene.dodge);
         let scale = if share > 1.0 { share.recip() } else { 1.0 };
         let [right, down] = scene.dodge.map(|d| d * config.forward_speed_mps * scale);
-        [forward_mps, right, down]
+        let (left_limit, right_limit) = scene.lateral_limits_mps;
+        [forward_mps, right.clamp(-left_limit, right_limit), down]
     }
 
     /// First-order low-pass toward `target`, then at most `max_accel_mps2 · dt_s` of change
@@ -805,6 +918,7 @@ impl Planner {
     }
 }
 
+pub mod memory;
 #[cfg(test)]
 mod properties;
 #[cfg(test)]

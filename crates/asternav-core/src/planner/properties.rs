@@ -35,6 +35,9 @@ prop_compose! {
         central_window_fraction in open_closed(0.0, 1.0),
         blocked_speed_fraction in closed(0.0, 1.0),
         brake_share in open_closed(0.0, 1.0),
+        memory_s in prop_oneof![Just(0.0), closed(0.0, 30.0)],
+        memory_range_m in open_closed(0.0, 20.0),
+        side_clearance_m in closed(0.0, 5.0),
     ) -> PlannerConfig {
         PlannerConfig {
             forward_speed_mps,
@@ -51,6 +54,9 @@ prop_compose! {
             central_window_fraction,
             blocked_speed_fraction,
             brake_distance_m: (brake_share * foreground_depth_m).max(f64::MIN_POSITIVE),
+            memory_s,
+            memory_range_m,
+            side_clearance_m,
         }
     }
 }

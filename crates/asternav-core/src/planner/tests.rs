@@ -711,3 +711,88 @@ fn full_resolution_free_space_is_searched_on_a_grid_with_the_same_answer() {
     );
     assert!(plan.target.down_mps.abs() < 0.005, "{plan:?}");
 }
+
+/// Flies a planner past a remembered obstacle: a patch at the right edge at 1.6 m (beyond
+/// Z_F, so never dodged), then open frames at 0.5 m/s until it is beside the vehicle, then
+/// `last` (0.1 s frames; no smoothing or rate limit, so commands equal targets).
+fn pass_an_obstacle_on_the_right(memory_s: f64, last: &Array2<f32>) -> Plan {
+    let config = PlannerConfig {
+        smoothing_time_s: 0.0,
+        max_accel_mps2: 100.0,
+        memory_s,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let mut patch = open_scene();
+    patch.slice_mut(s![20..28, 62..]).fill(1.6);
+    let step = |planner: &mut Planner, depth: &Array2<f32>| {
+        let map = depth_map(depth.clone(), 0.0);
+        planner.plan(PlannerInput::Depth(&map), 0.1).unwrap()
+    };
+    assert_eq!(step(&mut planner, &patch).command.forward_mps, 0.5);
+    // The memory samples every 2nd column (64 × 48 px ≥ 1728 samples): column 63, so
+    // x = 0.315 · 1.6 = 0.504 m. 22 frames at 0.05 m each bring z from 1.6 to 0.5 m, the
+    // look-ahead of 1 s of cruise.
+    for _ in 0..22 {
+        let plan = step(&mut planner, &open_scene());
+        assert_eq!(plan.command.forward_mps, 0.5, "{plan:?}");
+    }
+    if memory_s > 0.0 {
+        assert_eq!(planner.remembered_points(), 4, "rows 21, 23, 25, 27");
+    }
+    step(&mut planner, last)
+}
+
+#[test]
+fn a_remembered_obstacle_beside_the_vehicle_caps_the_dodge_toward_it() {
+    let mut left_wall = open_scene();
+    left_wall.slice_mut(s![.., ..32]).fill(1.2);
+    // The hand-computed dodge of `obstacle_on_the_left_half_is_dodged_right_...`.
+    let free = pass_an_obstacle_on_the_right(0.0, &left_wall);
+    assert!(close(free.target.right_mps, 0.5555, 1e-4), "{free:?}");
+    // Beside: 0.504 m right; it allows (0.504 − 0.3) / 0.5 s = 0.408 m/s toward it.
+    let capped = pass_an_obstacle_on_the_right(3.0, &left_wall);
+    assert!(close(capped.target.right_mps, 0.408, 1e-4), "{capped:?}");
+    assert_eq!(capped.target.forward_mps, free.target.forward_mps);
+    // A dodge away from it is left alone.
+    let mut right_wall = open_scene();
+    right_wall.slice_mut(s![.., 32..]).fill(1.2);
+    let away = pass_an_obstacle_on_the_right(3.0, &right_wall);
+    assert!(close(away.target.right_mps, -0.5555, 1e-4), "{away:?}");
+}
+
+#[test]
+fn the_memory_forgets_after_memory_s_and_on_reset() {
+    let mut left_wall = open_scene();
+    left_wall.slice_mut(s![.., ..32]).fill(1.2);
+    // 2.3 s after it was seen the patch is still remembered at memory_s = 2.5 …
+    let kept = pass_an_obstacle_on_the_right(2.5, &left_wall);
+    assert!(close(kept.target.right_mps, 0.408, 1e-4), "{kept:?}");
+    // … and forgotten at 2.25 (2.2 s old at the 22nd open frame, 2.3 s at the last).
+    let forgotten = pass_an_obstacle_on_the_right(2.25, &left_wall);
+    assert!(
+        close(forgotten.target.right_mps, 0.5555, 1e-4),
+        "{forgotten:?}"
+    );
+    let mut planner = planner();
+    let mut patch = open_scene();
+    patch.slice_mut(s![20..28, 62..]).fill(1.6);
+    planner
+        .plan(PlannerInput::Depth(&depth_map(patch, 0.0)), 0.1)
+        .unwrap();
+    assert_eq!(planner.remembered_points(), 4);
+    planner.reset();
+    assert_eq!(planner.remembered_points(), 0);
+}
+
+#[test]
+fn sees_is_the_pixel_grid_in_front_of_the_camera() {
+    let intrinsics = intrinsics();
+    // Column 63 is 0.315 right of the axis at unit depth; the grid ends half a pixel on.
+    assert!(intrinsics.sees([0.319, 0.0, 1.0]));
+    assert!(!intrinsics.sees([0.321, 0.0, 1.0]));
+    assert!(intrinsics.sees([-0.319, 0.239, 1.0]));
+    assert!(!intrinsics.sees([0.0, -0.241, 1.0]));
+    assert!(!intrinsics.sees([0.0, 0.0, -1.0]));
+    assert!(!intrinsics.sees([0.0, 0.0, 0.0]));
+}

@@ -1,0 +1,218 @@
+//! The planner's short memory of obstacles that have left the view.
+//!
+//! The default camera sees ±11° across: an obstacle the vehicle is about to pass leaves the
+//! image long before it is passed, and a dodge can then carry the vehicle sideways into it.
+//! This module owns the points that keep it in mind. Each frame, the points the input showed
+//! nearer than `memory_range_m` are remembered in the camera frame (x right, y down,
+//! z forward). Before the next frame they are moved against the vehicle's commanded motion
+//! (dead reckoning over a few seconds: the autopilot holds the heading, and its drift
+//! is centimetres per second). Points older than `memory_s` are forgotten, and so are
+//! points the new frame covers, because that frame replaces them.
+//!
+//! The planner asks the memory one question: how far is the nearest remembered point
+//! beside the vehicle, on the left and on the right. A point is beside it when its height
+//! is within `side_clearance_m` of the camera's, and it lies between `side_clearance_m`
+//! behind and [`SIDE_LOOKAHEAD_S`] of cruise ahead. The planner then caps the lateral speed
+//! toward that side so the vehicle stops `side_clearance_m` short of it.
+
+use std::collections::VecDeque;
+
+/// How far ahead, in seconds of cruise, a remembered point still counts as beside the
+/// vehicle: one that near is reached before a sidestep could be undone.
+pub const SIDE_LOOKAHEAD_S: f64 = 1.0;
+
+/// The time over which a lateral speed toward a remembered obstacle must be able to stop
+/// within the gap left, s: the autopilot's response lag (about 0.35 s in ArduPilot's
+/// GUIDED mode) plus its deceleration.
+pub const SIDE_STOP_TIME_S: f64 = 0.5;
+
+/// The most points kept; beyond it the oldest go first. A frame adds at most
+/// [`MAX_SAMPLES_PER_FRAME`], and points leave the view only at its edges, so this bound is
+/// reached only when a wide view is full of near obstacles for seconds.
+pub const MAX_POINTS: usize = 16_384;
+
+/// Largest number of pixels of one frame sampled into the memory (a grid over the frame).
+pub const MAX_SAMPLES_PER_FRAME: usize = 48 * 36;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Remembered {
+    /// Camera frame, m.
+    position_m: [f64; 3],
+    /// Time since it was seen, s.
+    age_s: f64,
+}
+
+/// Remembered obstacle points, in the camera frame of the newest frame.
+#[derive(Debug, Clone, Default)]
+pub struct ObstacleMemory {
+    /// Oldest first.
+    points: VecDeque<Remembered>,
+}
+
+/// The nearest remembered obstacle on each side of the vehicle, lateral distances in m
+/// (`f64::INFINITY` when there is none).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SideGaps {
+    /// Nearest |x| among the points to the left (x < 0).
+    pub left_m: f64,
+    /// Nearest x among the points to the right (x ≥ 0).
+    pub right_m: f64,
+}
+
+impl ObstacleMemory {
+    /// Forgets every point.
+    pub fn clear(&mut self) {
+        self.points.clear();
+    }
+
+    /// How many points are remembered.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether nothing is remembered.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The vehicle moved by `displacement_m` (camera frame) over `dt_s`: every point moves
+    /// the other way and ages. Points older than `keep_s`, and points for which
+    /// `in_view(position)` holds (the new frame sees them), are forgotten.
+    pub fn advance(
+        &mut self,
+        displacement_m: [f64; 3],
+        dt_s: f64,
+        keep_s: f64,
+        in_view: impl Fn([f64; 3]) -> bool,
+    ) {
+        self.points.retain_mut(|point| {
+            for (coordinate, moved) in point.position_m.iter_mut().zip(displacement_m) {
+                *coordinate -= moved;
+            }
+            point.age_s += dt_s;
+            point.age_s <= keep_s && !in_view(point.position_m)
+        });
+    }
+
+    /// Remembers a point seen now (camera frame, m). At capacity the oldest point goes.
+    pub fn remember(&mut self, position_m: [f64; 3]) {
+        if self.points.len() >= MAX_POINTS {
+            self.points.pop_front();
+        }
+        self.points.push_back(Remembered {
+            position_m,
+            age_s: 0.0,
+        });
+    }
+
+    /// The nearest points beside the vehicle: within `band_m` of the camera's height and
+    /// between `band_m` behind and `ahead_m` ahead of it.
+    pub fn side_gaps(&self, band_m: f64, ahead_m: f64) -> SideGaps {
+        let mut gaps = SideGaps {
+            left_m: f64::INFINITY,
+            right_m: f64::INFINITY,
+        };
+        for &Remembered {
+            position_m: [x, y, z],
+            ..
+        } in &self.points
+        {
+            if y.abs() > band_m || z < -band_m || z > ahead_m {
+                continue;
+            }
+            let side = if x < 0.0 {
+                &mut gaps.left_m
+            } else {
+                &mut gaps.right_m
+            };
+            *side = side.min(x.abs());
+        }
+        gaps
+    }
+}
+
+impl SideGaps {
+    /// The largest lateral speed toward each side, (left, right) in m/s, that stops
+    /// `clearance_m` short of the nearest point within [`SIDE_STOP_TIME_S`].
+    pub fn speed_limits_mps(&self, clearance_m: f64) -> (f64, f64) {
+        let limit = |gap_m: f64| (gap_m - clearance_m).max(0.0) / SIDE_STOP_TIME_S;
+        (limit(self.left_m), limit(self.right_m))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn never(_: [f64; 3]) -> bool {
+        false
+    }
+
+    #[test]
+    fn points_move_against_the_vehicle_and_age_out() {
+        let mut memory = ObstacleMemory::default();
+        memory.remember([0.4, 0.0, 1.0]);
+        // 0.5 m/s forward and 0.1 m/s right for 1 s, in eight steps (binary-exact times).
+        for _ in 0..8 {
+            memory.advance([0.0125, 0.0, 0.0625], 0.125, 3.0, never);
+        }
+        let gaps = memory.side_gaps(0.3, 1.0);
+        assert!((gaps.right_m - 0.3).abs() < 1e-9, "{gaps:?}");
+        assert_eq!(gaps.left_m, f64::INFINITY);
+        // The point is now 0.5 m ahead, beyond a 0.4 m look-ahead.
+        assert_eq!(memory.side_gaps(0.3, 0.4).right_m, f64::INFINITY);
+        for _ in 0..16 {
+            memory.advance([0.0; 3], 0.125, 3.0, never);
+        }
+        assert_eq!(memory.len(), 1, "3.0 s old is still kept");
+        memory.advance([0.0; 3], 0.125, 3.0, never);
+        assert!(memory.is_empty(), "older than keep_s is forgotten");
+    }
+
+    #[test]
+    fn points_the_new_frame_sees_are_forgotten() {
+        let mut memory = ObstacleMemory::default();
+        memory.remember([0.1, 0.0, 1.0]);
+        memory.remember([0.5, 0.0, 1.0]);
+        // A view of ±11°: x/z within ±0.19.
+        memory.advance([0.0; 3], 0.05, 3.0, |[x, _, z]| {
+            z > 0.0 && (x / z).abs() < 0.19
+        });
+        assert_eq!(memory.len(), 1);
+        assert_eq!(memory.side_gaps(0.3, 2.0).right_m, 0.5);
+    }
+
+    #[test]
+    fn only_points_at_the_vehicles_height_and_beside_it_count() {
+        let mut memory = ObstacleMemory::default();
+        for point in [
+            [-0.6, 0.0, 0.2],
+            [-0.5, 0.5, 0.0],  // below the band
+            [-0.4, -0.5, 0.0], // above it
+            [-0.2, 0.0, -0.5], // passed
+            [-0.1, 0.0, 1.5],  // too far ahead
+            [0.7, 0.2, -0.2],
+        ] {
+            memory.remember(point);
+        }
+        let gaps = memory.side_gaps(0.3, 1.0);
+        assert_eq!((gaps.left_m, gaps.right_m), (0.6, 0.7));
+        // (0.6 - 0.3) / 0.5 and (0.7 - 0.3) / 0.5; a gap under the clearance allows nothing.
+        let (left, right) = gaps.speed_limits_mps(0.3);
+        assert!((left - 0.6).abs() < 1e-12 && (right - 0.8).abs() < 1e-12);
+        assert_eq!(gaps.speed_limits_mps(0.65).0, 0.0);
+    }
+
+    #[test]
+    fn at_capacity_the_oldest_point_goes() {
+        let mut memory = ObstacleMemory::default();
+        memory.remember([-0.2, 0.0, 0.0]);
+        for _ in 1..MAX_POINTS {
+            memory.remember([5.0, 0.0, 0.0]);
+        }
+        assert_eq!(memory.side_gaps(0.3, 1.0).left_m, 0.2);
+        memory.remember([5.0, 0.0, 0.0]);
+        assert_eq!(memory.len(), MAX_POINTS);
+        assert_eq!(memory.side_gaps(0.3, 1.0).left_m, f64::INFINITY);
+    }
+}
