@@ -26,7 +26,8 @@
 //! before they are passed. The planner remembers what it saw nearer than `memory_range_m`
 //! for `memory_s`, moved by its own commands ([`memory`]), and caps the lateral speed
 //! toward a remembered obstacle beside the vehicle so that it stops `side_clearance_m`
-//! short of it.
+//! short of it; from one already nearer it sidesteps away, and between two such obstacles
+//! it stops and centres.
 //!
 //! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
 //! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
@@ -868,8 +869,41 @@ impl Planner {
 
     /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre (zero
     /// when braking), plus the dodge scaled down as a whole (keeping its direction) to fit
-    /// the lateral and vertical limits.
+    /// the lateral and vertical limits, then held to what the remembered obstacles beside
+    /// the vehicle allow (see [`Self::beside_remembered`]).
     fn target(&self, scene: &Scene) -> [f64; 3] {
+        let [forward_mps, right_mps, down_mps] = self.view_target(scene);
+        let (forward_mps, right_mps) =
+            self.beside_remembered(forward_mps, right_mps, scene.lateral_limits_mps);
+        [forward_mps, right_mps, down_mps]
+    }
+
+    /// The remembered obstacles' say over a command: with `limits` (left, right) from
+    /// [`memory::SideGaps::speed_limits_mps`], the lateral speed must lie in
+    /// [−left, right], which a remembered obstacle inside the clearance turns into a
+    /// minimum speed away from it. When obstacles inside the clearance on both sides leave
+    /// no such speed, the vehicle stops and centres between them.
+    fn beside_remembered(
+        &self,
+        forward_mps: f64,
+        right_mps: f64,
+        (left_limit, right_limit): (f64, f64),
+    ) -> (f64, f64) {
+        let max_lateral_mps = self.config.max_lateral_mps;
+        let (lowest, highest) = (-left_limit, right_limit);
+        if lowest <= highest {
+            let right_mps = right_mps
+                .clamp(lowest, highest)
+                .clamp(-max_lateral_mps, max_lateral_mps);
+            (forward_mps, right_mps)
+        } else {
+            let centring_mps = (0.5 * (lowest + highest)).clamp(-max_lateral_mps, max_lateral_mps);
+            (0.0, centring_mps)
+        }
+    }
+
+    /// [`Self::target`] from this frame's view alone.
+    fn view_target(&self, scene: &Scene) -> [f64; 3] {
         let config = &self.config;
         let pixels = (self.intrinsics.width_px * self.intrinsics.height_px) as f64;
         let central = if self.is_blocked(scene.central_pixels) {
@@ -889,8 +923,7 @@ impl Planner {
         let share = self.limit_share(scene.dodge);
         let scale = if share > 1.0 { share.recip() } else { 1.0 };
         let [right, down] = scene.dodge.map(|d| d * config.forward_speed_mps * scale);
-        let (left_limit, right_limit) = scene.lateral_limits_mps;
-        [forward_mps, right.clamp(-left_limit, right_limit), down]
+        [forward_mps, right, down]
     }
 
     /// First-order low-pass toward `target`, then at most `max_accel_mps2 · dt_s` of change

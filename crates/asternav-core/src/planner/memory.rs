@@ -13,7 +13,9 @@
 //! beside the vehicle, on the left and on the right. A point is beside it when its height
 //! is within `side_clearance_m` of the camera's, and it lies between `side_clearance_m`
 //! behind and [`SIDE_LOOKAHEAD_S`] of cruise ahead. The planner then caps the lateral speed
-//! toward that side so the vehicle stops `side_clearance_m` short of it.
+//! toward that side so the vehicle stops `side_clearance_m` short of it, and moves away
+//! from a point already nearer than that, which the view-driven dodge stopped pushing
+//! against when it left the view.
 
 use std::collections::VecDeque;
 
@@ -133,9 +135,11 @@ impl ObstacleMemory {
 
 impl SideGaps {
     /// The largest lateral speed toward each side, (left, right) in m/s, that stops
-    /// `clearance_m` short of the nearest point within [`SIDE_STOP_TIME_S`].
+    /// `clearance_m` short of the nearest point within [`SIDE_STOP_TIME_S`]. A point nearer
+    /// than `clearance_m` gives a negative limit: the speed at which to move away from it
+    /// to restore the clearance in that time.
     pub fn speed_limits_mps(&self, clearance_m: f64) -> (f64, f64) {
-        let limit = |gap_m: f64| (gap_m - clearance_m).max(0.0) / SIDE_STOP_TIME_S;
+        let limit = |gap_m: f64| (gap_m - clearance_m) / SIDE_STOP_TIME_S;
         (limit(self.left_m), limit(self.right_m))
     }
 }
@@ -197,10 +201,11 @@ mod tests {
         }
         let gaps = memory.side_gaps(0.3, 1.0);
         assert_eq!((gaps.left_m, gaps.right_m), (0.6, 0.7));
-        // (0.6 - 0.3) / 0.5 and (0.7 - 0.3) / 0.5; a gap under the clearance allows nothing.
+        // (0.6 - 0.3) / 0.5 and (0.7 - 0.3) / 0.5; a gap under the clearance asks for a move
+        // away: (0.6 - 0.65) / 0.5 toward the left is 0.1 m/s to the right.
         let (left, right) = gaps.speed_limits_mps(0.3);
         assert!((left - 0.6).abs() < 1e-12 && (right - 0.8).abs() < 1e-12);
-        assert_eq!(gaps.speed_limits_mps(0.65).0, 0.0);
+        assert!((gaps.speed_limits_mps(0.65).0 + 0.1).abs() < 1e-12);
     }
 
     #[test]

@@ -278,6 +278,8 @@ proptest! {
     /// Foreground confined to one half of a centred camera's view, anything but foreground
     /// (free or invalid pixels) beside it, and free space over the other half: neither the
     /// push nor the free-space steer may move toward that half, in any frame of a sequence.
+    /// The obstacle memory is off: a remembered obstacle inside the side clearance rightly
+    /// sends the vehicle away from it, whatever the view holds (its own tests).
     #[test]
     fn foreground_on_one_side_only_is_never_dodged_toward(
         config in configs(),
@@ -305,6 +307,7 @@ proptest! {
             width_px: width,
             height_px: height,
         };
+        let config = PlannerConfig { memory_s: 0.0, ..config };
         let mut planner = Planner::new(config.clone(), intrinsics).unwrap();
         for (depth, depth_regions, sigma, beyond_m, dt_s) in frames {
             let sigma_m = plane(height, width, &sigma, &[]);
@@ -325,7 +328,7 @@ proptest! {
         }
     }
 
-    /// The same in foreground mode: a mask set on one half only.
+    /// The same in foreground mode: a mask set on one half only (memory off, as above).
     #[test]
     fn masked_foreground_on_one_side_only_is_never_dodged_toward(
         config in configs(),
@@ -347,6 +350,7 @@ proptest! {
             width_px: width,
             height_px: height,
         };
+        let config = PlannerConfig { memory_s: 0.0, ..config };
         let mut planner = Planner::new(config.clone(), intrinsics).unwrap();
         for (mask, mask_regions, dt_s) in frames {
             let base: Vec<f32> = mask.iter().map(|&m| f32::from(u8::from(m))).collect();

@@ -796,3 +796,41 @@ fn sees_is_the_pixel_grid_in_front_of_the_camera() {
     assert!(!intrinsics.sees([0.0, 0.0, -1.0]));
     assert!(!intrinsics.sees([0.0, 0.0, 0.0]));
 }
+
+/// A planner with Z_F = 0.8 m (so patches at 0.9 m are remembered, never dodged) and a
+/// 1 m/s cruise (a 1 m look-ahead) that has seen `patch`, then one open frame 0.1 s on:
+/// the patch's points are 0.8 m ahead and out of view.
+fn after_passing(patch: &Array2<f32>) -> Plan {
+    let config = PlannerConfig {
+        smoothing_time_s: 0.0,
+        max_accel_mps2: 100.0,
+        foreground_depth_m: 0.8,
+        forward_speed_mps: 1.0,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let mut plan = |depth: &Array2<f32>| {
+        let map = depth_map(depth.clone(), 0.0);
+        planner.plan(PlannerInput::Depth(&map), 0.1).unwrap()
+    };
+    assert_eq!(plan(patch).target.right_mps, 0.0);
+    plan(&open_scene())
+}
+
+#[test]
+fn a_remembered_obstacle_inside_the_clearance_is_sidestepped_away_from() {
+    let mut right_patch = open_scene();
+    right_patch.slice_mut(s![20..28, 62..]).fill(0.9);
+    // Column 63 at 0.9 m: x = 0.315 · 0.9 = 0.2835 m, inside the 0.3 m clearance, so the
+    // vehicle moves left at (0.2835 − 0.3) / 0.5 s = 0.033 m/s with nothing in view.
+    let plan = after_passing(&right_patch);
+    assert!(close(plan.target.right_mps, -0.033, 1e-6), "{plan:?}");
+    assert_eq!(plan.target.forward_mps, 1.0);
+    // Inside the clearance on both sides (column 1: x = −0.305 · 0.9 = −0.2745 m) no
+    // sidestep clears both: it stops, centring at ((0.3 − 0.2745) − (0.3 − 0.2835)) / 0.5 / 2.
+    let mut both = right_patch;
+    both.slice_mut(s![20..28, ..2]).fill(0.9);
+    let plan = after_passing(&both);
+    assert_eq!(plan.target.forward_mps, 0.0, "{plan:?}");
+    assert!(close(plan.target.right_mps, 0.009, 1e-6), "{plan:?}");
+}
