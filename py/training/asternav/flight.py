@@ -14,7 +14,7 @@ import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,23 +97,37 @@ def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
     total = options.runs * sum(len(SCENE_NAMES) if s == "all" else 1 for s in options.scenes)
     from tqdm import tqdm
 
-    with (
-        tempfile.TemporaryFile(mode="w+") as stderr,
-        tqdm(total=total, unit="flight", disable=not options.progress) as bar,
-    ):
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True)
-        assert process.stdout is not None
+    with tqdm(total=total, unit="flight", disable=not options.progress) as bar:
         successes = 0
-        for line in process.stdout:
-            event = json.loads(line)
+
+        def show(event: dict[str, Any]) -> None:
+            nonlocal successes
             successes += event["outcome"] == "success"
             bar.set_postfix_str(f"{event['scene']} {successes}/{bar.n + 1} ok")
             bar.update(1)
+
+        return run_simulator(command, record_path, show)
+
+
+def run_simulator(
+    command: Sequence[str], record_path: Path, on_flight: Callable[[dict[str, Any]], None]
+) -> dict[str, Any]:
+    """Runs ``asternav-sim`` (``command``, with ``--progress``), hands each flight's progress
+    line to ``on_flight`` as it ends, and returns the record written to ``record_path``.
+
+    Raises:
+        FlightError: the simulator failed; the message is its own.
+    """
+    with tempfile.TemporaryFile(mode="w+") as stderr:
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True)
+        assert process.stdout is not None
+        for line in process.stdout:
+            on_flight(json.loads(line))
         status = process.wait()
         stderr.seek(0)
         log = stderr.read().strip()
     if status != 0:
-        raise FlightError(log or f"{binary} exited with status {status}")
+        raise FlightError(log or f"{command[0]} exited with status {status}")
     loaded: dict[str, Any] = json.loads(record_path.read_text())
     return loaded
 

@@ -17,14 +17,13 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import subprocess
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from asternav.flight import FlightError, find_binary
+from asternav.flight import FlightError, find_binary, run_simulator
 
 #: A gap between two setpoints longer than this many control periods is a missed tick, as
 #: the runtime counts its own (docs/telemetry.md).
@@ -63,23 +62,16 @@ def fly(options: SoakOptions, work: Path) -> dict[str, Any]:
         command += ["-c", str(options.config)]
     from tqdm import tqdm
 
-    with (
-        tempfile.TemporaryFile(mode="w+") as stderr,
-        tqdm(total=round(seconds), unit="s", disable=not options.progress) as bar,
-    ):
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True)
-        assert process.stdout is not None
-        for flights, line in enumerate(process.stdout, start=1):
-            event = json.loads(line)
+    with tqdm(total=round(seconds), unit="s", disable=not options.progress) as bar:
+        flights = 0
+
+        def show(event: dict[str, Any]) -> None:
+            nonlocal flights
+            flights += 1
             bar.set_postfix_str(f"{flights} flights, last {event['scene']}: {event['outcome']}")
             bar.update(max(0, min(round(event["wall_s"]), bar.total) - bar.n))
-        status = process.wait()
-        stderr.seek(0)
-        log = stderr.read().strip()
-    if status != 0:
-        raise FlightError(log or f"{binary} exited with status {status}")
-    loaded: dict[str, Any] = json.loads(record_path.read_text())
-    return loaded
+
+        return run_simulator(command, record_path, show)
 
 
 def nearest_rank(values: Sequence[float], q: float) -> float:
