@@ -99,16 +99,8 @@ struct FlightArgs {
     /// Software in the loop: fly the unmodified asternav-onboard over Zenoh and MAVLink.
     #[arg(long)]
     sitl: bool,
-    /// The perception backend (default: the config's).
-    #[arg(long, value_enum)]
-    backend: Option<BackendArg>,
-    /// The runtime config whose perception, planner and control are flown (default: the
-    /// built-in defaults, as config/onboard.toml documents them).
-    #[arg(short = 'c', long)]
-    config: Option<PathBuf>,
-    /// The AsterNet model (overrides the config).
-    #[arg(long)]
-    model: Option<PathBuf>,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
     /// The asternav-onboard binary for --sitl (default: $ASTERNAV_ONBOARD, else beside this
     /// one).
     #[arg(long)]
@@ -136,6 +128,21 @@ struct FlightArgs {
     monitor_period: f64,
 }
 
+/// The runtime config that flies (or sees one frame), with its overrides.
+#[derive(clap::Args)]
+struct RuntimeArgs {
+    /// The perception backend (default: the config's).
+    #[arg(long, value_enum)]
+    backend: Option<BackendArg>,
+    /// The runtime config whose perception, planner and control run (default: the
+    /// built-in defaults, as config/onboard.toml documents them).
+    #[arg(short = 'c', long)]
+    config: Option<PathBuf>,
+    /// The AsterNet model (overrides the config).
+    #[arg(long)]
+    model: Option<PathBuf>,
+}
+
 #[derive(clap::Args)]
 struct RenderArgs {
     /// A preset or a scene file.
@@ -150,15 +157,8 @@ struct RenderArgs {
     /// Heading, radians counter-clockwise from +x (default: the start's).
     #[arg(long)]
     yaw: Option<f64>,
-    /// The perception backend (default: the config's).
-    #[arg(long, value_enum)]
-    backend: Option<BackendArg>,
-    /// The runtime config whose perception and planner run on the frame.
-    #[arg(short = 'c', long)]
-    config: Option<PathBuf>,
-    /// The AsterNet model (overrides the config).
-    #[arg(long)]
-    model: Option<PathBuf>,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
     /// The folder to write: image.png (linear, 65535 = white), depth_true.png and
     /// depth_estimated.png (mm), render.json.
     #[arg(long)]
@@ -244,23 +244,19 @@ fn scenes(names: &[String], seed: u64) -> Result<Vec<(String, Scene)>> {
     Ok(out)
 }
 
-fn runtime_config(
-    path: Option<&Path>,
-    backend: Option<BackendArg>,
-    model: Option<&Path>,
-) -> Result<OnboardConfig> {
-    let mut config = match path {
+fn runtime_config(args: &RuntimeArgs) -> Result<OnboardConfig> {
+    let mut config = match &args.config {
         Some(path) => OnboardConfig::load(path)?,
         None => OnboardConfig::default(),
     };
-    if let Some(backend) = backend {
+    if let Some(backend) = args.backend {
         config.perception.backend = match backend {
             BackendArg::Asternet => Backend::Asternet,
             BackendArg::Dog => Backend::Dog,
         };
     }
-    if let Some(model) = model {
-        config.perception.model = model.to_path_buf();
+    if let Some(model) = &args.model {
+        config.perception.model.clone_from(model);
     }
     config.validate()?;
     Ok(config)
@@ -281,7 +277,7 @@ fn millimetres(depth_m: &ArrayView2<'_, f32>) -> Array2<u16> {
 }
 
 fn render_frame(args: &RenderArgs) -> Result<()> {
-    let config = runtime_config(args.config.as_deref(), args.backend, args.model.as_deref())?;
+    let config = runtime_config(&args.runtime)?;
     let (_, scene) = scenes(std::slice::from_ref(&args.scene), args.seed)?
         .pop()
         .context("no scene")?;
@@ -358,7 +354,7 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
     if !args.faults.is_empty() && !args.sitl {
         bail!("--fault needs --sitl: faults are injected around the real runtime");
     }
-    let config = runtime_config(args.config.as_deref(), args.backend, args.model.as_deref())?;
+    let config = runtime_config(&args.runtime)?;
     let mut params = FlightParams::default();
     if let Some(max_time) = args.max_time {
         params.max_time_s = max_time;

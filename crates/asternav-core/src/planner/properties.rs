@@ -213,6 +213,32 @@ impl Side {
     }
 }
 
+/// A planner for the one-sided properties: a centred camera of `width × height` px and focal
+/// length `focal_px`, with the obstacle memory off (a remembered obstacle inside the side
+/// clearance rightly sends the vehicle away from it, whatever the view holds; its own tests
+/// cover that). Returns the config it runs.
+fn one_sided_planner(
+    config: &PlannerConfig,
+    width: usize,
+    height: usize,
+    focal_px: f64,
+) -> (PlannerConfig, Planner) {
+    let intrinsics = Intrinsics {
+        fx_px: focal_px,
+        fy_px: focal_px,
+        cx_px: (width as f64 - 1.0) / 2.0,
+        cy_px: (height as f64 - 1.0) / 2.0,
+        width_px: width,
+        height_px: height,
+    };
+    let config = PlannerConfig {
+        memory_s: 0.0,
+        ..config.clone()
+    };
+    let planner = Planner::new(config.clone(), intrinsics).unwrap();
+    (config, planner)
+}
+
 fn sides() -> impl Strategy<Value = Side> {
     prop_oneof![
         Just(Side::Left),
@@ -277,9 +303,8 @@ proptest! {
 
     /// Foreground confined to one half of a centred camera's view, anything but foreground
     /// (free or invalid pixels) beside it, and free space over the other half: neither the
-    /// push nor the free-space steer may move toward that half, in any frame of a sequence.
-    /// The obstacle memory is off: a remembered obstacle inside the side clearance rightly
-    /// sends the vehicle away from it, whatever the view holds (its own tests).
+    /// push nor the free-space steer may move toward that half, in any frame of a sequence
+    /// (obstacle memory off: see `one_sided_planner`).
     #[test]
     fn foreground_on_one_side_only_is_never_dodged_toward(
         config in configs(),
@@ -299,16 +324,7 @@ proptest! {
         ),
     ) {
         let (width, height) = (2 * half_width, 2 * half_height);
-        let intrinsics = Intrinsics {
-            fx_px: focal_px,
-            fy_px: focal_px,
-            cx_px: (width as f64 - 1.0) / 2.0,
-            cy_px: (height as f64 - 1.0) / 2.0,
-            width_px: width,
-            height_px: height,
-        };
-        let config = PlannerConfig { memory_s: 0.0, ..config };
-        let mut planner = Planner::new(config.clone(), intrinsics).unwrap();
+        let (config, mut planner) = one_sided_planner(&config, width, height, focal_px);
         for (depth, depth_regions, sigma, beyond_m, dt_s) in frames {
             let sigma_m = plane(height, width, &sigma, &[]);
             let mut depth_m = plane(height, width, &depth, &depth_regions);
@@ -328,7 +344,7 @@ proptest! {
         }
     }
 
-    /// The same in foreground mode: a mask set on one half only (memory off, as above).
+    /// The same in foreground mode: a mask set on one half only.
     #[test]
     fn masked_foreground_on_one_side_only_is_never_dodged_toward(
         config in configs(),
@@ -342,16 +358,7 @@ proptest! {
         ),
     ) {
         let (width, height) = (2 * half_width, 2 * half_height);
-        let intrinsics = Intrinsics {
-            fx_px: focal_px,
-            fy_px: focal_px,
-            cx_px: (width as f64 - 1.0) / 2.0,
-            cy_px: (height as f64 - 1.0) / 2.0,
-            width_px: width,
-            height_px: height,
-        };
-        let config = PlannerConfig { memory_s: 0.0, ..config };
-        let mut planner = Planner::new(config.clone(), intrinsics).unwrap();
+        let (_, mut planner) = one_sided_planner(&config, width, height, focal_px);
         for (mask, mask_regions, dt_s) in frames {
             let base: Vec<f32> = mask.iter().map(|&m| f32::from(u8::from(m))).collect();
             let mut mask = plane(height, width, &base, &mask_regions).mapv(|v| v > 0.5);
