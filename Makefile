@@ -63,11 +63,13 @@ flight: onboard ## closed-loop flights of the four preset scenes with the shippe
 	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs $(FLIGHT_RUNS) --seed 0 \
 		--json $(OUT)/flight/summary.json --report $(OUT)/flight
 
-flight-table: onboard ## Table I as the issue measures it: 30 flights per scene, AsterNet and DoG; out/flight-table
+flight-table: onboard ## Table I as the issue measures it: 30 flights per scene, AsterNet, DoG and true depth; out/flight-table
 	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs 30 --seed 0 --backend asternet \
 		--json $(OUT)/flight-table/asternet.json --report $(OUT)/flight-table/asternet
 	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs 30 --seed 0 --backend dog \
 		--json $(OUT)/flight-table/dog.json --report $(OUT)/flight-table/dog
+	ASTERNAV_SIM=$(SIM) $(BIN)/asternav eval flight --scene all --runs 30 --seed 0 --true-depth \
+		--json $(OUT)/flight-table/true-depth.json --report $(OUT)/flight-table/true-depth
 
 dataset: install ## a 1,000-sample synthetic dataset from the coded bank, in out/data/synth-1k
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded

@@ -128,6 +128,28 @@ def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
     assert abs(len(local["track"]) - len(sitl["track"])) <= 20
 
 
+def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> None:
+    scene = wall_scene(tmp_path / "wall.json")
+    out, report = tmp_path / "summary.json", tmp_path / "report"
+    done = eval_flight(
+        "--scene", str(scene), "--runs", "2", "--seed", "3", "--max-time", "20",
+        "--true-depth", "--json", str(out), "--report", str(report),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(out.read_text())
+    assert summary["backend"] == "true-depth"
+    assert summary["scenes"]["wall"]["successes"] == 2
+    # The box spans y = -0.15 to 0.45 m (left is +y): passing it untouched means passing
+    # right of y = -0.15 m minus the robot's 0.105 m radius.
+    for record in flights(report):
+        beside = [p["position_m"][1] for p in record["track"] if 2.2 < p["position_m"][0] < 2.6]
+        assert beside
+        assert max(beside) < -0.255, beside
+    refused = eval_flight("--scene", str(scene), "--runs", "1", "--sitl", "--true-depth")
+    assert refused.returncode != 0
+    assert "--true-depth" in refused.stderr
+
+
 def test_bad_scenes_are_named(tmp_path: Path) -> None:
     done = eval_flight("--scene", "meadow", "--runs", "1")
     assert done.returncode == 2

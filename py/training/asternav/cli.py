@@ -258,6 +258,7 @@ def _eval_flight(args: argparse.Namespace) -> int:
         runs=args.runs,
         seed=args.seed,
         sitl=args.sitl,
+        true_depth=args.true_depth,
         backend=args.backend,
         model=args.model,
         config=args.config,
@@ -577,6 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a preset's layout and flight i's noise, drift, gusts and start (seed + i)",
     )
     flights.add_argument("--sitl", action="store_true", help="software in the loop")
+    flights.add_argument(
+        "--true-depth",
+        action="store_true",
+        help="plan on the renderer's true depth instead of the backend's estimate: the "
+        "planner's own success rate, the most any perception can reach (not with --sitl)",
+    )
     flights.add_argument(
         "--fault",
         action="append",

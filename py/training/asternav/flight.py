@@ -64,6 +64,8 @@ class FlightOptions:
     runs: int
     seed: int
     sitl: bool = False
+    #: Plan on the renderer's true depth: the planner's own success rate (in-process only).
+    true_depth: bool = False
     backend: str | None = None
     model: Path | None = None
     config: Path | None = None
@@ -84,6 +86,8 @@ def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
         command += ["--scene", scene]
     if options.sitl:
         command.append("--sitl")
+    if options.true_depth:
+        command.append("--true-depth")
     for fault in options.faults:
         command += ["--fault", fault]
     for flag, value in (

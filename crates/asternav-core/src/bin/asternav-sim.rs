@@ -99,6 +99,10 @@ struct FlightArgs {
     /// Software in the loop: fly the unmodified asternav-onboard over Zenoh and MAVLink.
     #[arg(long)]
     sitl: bool,
+    /// In process, plan on the renderer's true depth instead of the backend's estimate: the
+    /// planner's and vehicle's own success rate, the most any perception can reach.
+    #[arg(long, conflicts_with = "sitl")]
+    true_depth: bool,
     #[command(flatten)]
     runtime: RuntimeArgs,
     /// The asternav-onboard binary for --sitl (default: $ASTERNAV_ONBOARD, else beside this
@@ -380,6 +384,8 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
             renderer.size_px(),
             &options,
         )?))
+    } else if args.true_depth {
+        Pilots::InProcess(Box::new(InProcessPilot::open_true_depth(&config, &bank)?))
     } else {
         Pilots::InProcess(Box::new(InProcessPilot::open(&config, &bank)?))
     };
@@ -462,6 +468,7 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
     let report = Report {
         mode: if args.sitl { "sitl" } else { "in-process" },
         backend: match config.perception.backend {
+            _ if args.true_depth => "true-depth",
             Backend::Asternet => "asternet",
             Backend::Dog => "dog",
         },

@@ -12,7 +12,7 @@ use super::inference::DepthBackend;
 use super::pipeline::{Failsafe, StartError, depth_failure};
 use crate::bank::PsfBank;
 use crate::depth::DepthMap;
-use crate::planner::{Intrinsics, Planner, PlannerInput, VelocityCommand};
+use crate::planner::{Intrinsics, Plan, Planner, PlannerError, PlannerInput, VelocityCommand};
 
 /// The planner's time step for the first frame, s (a 20 Hz camera's period).
 pub const FIRST_FRAME_STEP_S: f32 = 0.05;
@@ -115,7 +115,26 @@ impl Perception {
             DepthBackend::Asternet(_) => PlannerInput::Depth(&self.depth),
             DepthBackend::Dog(dog) => PlannerInput::Foreground(dog.foreground().view()),
         };
-        match self.planner.plan(input, dt_s) {
+        let planned = self.planner.plan(input, dt_s);
+        self.command_of(planned)
+    }
+
+    /// Plans on a depth map measured elsewhere instead of the backend's estimate: the
+    /// simulator's true depth, to measure the planner apart from perception.
+    pub fn plan_measured(
+        &mut self,
+        depth: &DepthMap,
+        dt_s: f32,
+    ) -> (VelocityCommand, Option<Failsafe>) {
+        let planned = self.planner.plan(PlannerInput::Depth(depth), dt_s);
+        self.command_of(planned)
+    }
+
+    fn command_of(
+        &mut self,
+        planned: Result<Plan, PlannerError>,
+    ) -> (VelocityCommand, Option<Failsafe>) {
+        match planned {
             Ok(plan) => (plan.command, None),
             Err(e) => {
                 tracing::error!("planner: {e}");

@@ -156,6 +156,8 @@ pub struct TrackPoint {
     pub position_m: [f64; 3],
     /// Velocity over the ground, world frame, m/s.
     pub velocity_mps: [f64; 3],
+    /// Heading, rad counter-clockwise from +x (the world frame's yaw).
+    pub yaw_rad: f64,
     /// The setpoint the autopilot was flying (FRD, m/s), if any had come.
     pub setpoint_frd_mps: Option<[f32; 3]>,
 }
@@ -247,6 +249,7 @@ pub fn fly(
             t_s,
             position_m: vehicle.position().into(),
             velocity_mps: vehicle.velocity().into(),
+            yaw_rad: vehicle.pose().yaw_rad,
             setpoint_frd_mps: setpoint,
         });
         renderer.render(scene, &vehicle.pose(), &mut sensor_rng, &mut frame)?;

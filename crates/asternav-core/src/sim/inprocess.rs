@@ -1,10 +1,15 @@
 //! The fast in-process pilot (feature `onboard`): the runtime's own [`Perception`] (AsterNet
 //! in ONNX Runtime or the DoG path, then the planner, with the same fail-safe verdicts) runs
 //! on each rendered frame in simulated time, without threads, sockets or waiting.
+//!
+//! With [`InProcessPilot::open_true_depth`] the planner plans on the renderer's true depth
+//! instead, as a perfect depth network would report it, so a flight's outcome measures the
+//! planner and the vehicle alone: the success rate any perception can at best reach.
 
 use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;
 use crate::bank::PsfBank;
+use crate::depth::DepthMap;
 use crate::onboard::config::OnboardConfig;
 use crate::onboard::perception::{FIRST_FRAME_STEP_S, Perception, planner_step_s};
 use crate::onboard::pipeline::StartError;
@@ -16,6 +21,27 @@ pub struct InProcessPilot {
     perception: Perception,
     pending: Option<VelocityCommand>,
     last_frame_s: Option<f64>,
+    true_depth: Option<TrueDepth>,
+}
+
+/// The renderer's depth as a perfect network would report it.
+#[derive(Debug)]
+struct TrueDepth {
+    /// The far end of the bank's depths: beyond it, and where nothing is hit, a network
+    /// trained on the bank reads this far, m.
+    far_m: f32,
+    map: DepthMap,
+}
+
+impl TrueDepth {
+    fn fill(&mut self, frame: &RenderedFrame) {
+        let far_m = self.far_m;
+        self.map
+            .depth_m
+            .zip_mut_with(&frame.depth_m, |estimate, &truth| {
+                *estimate = if truth > 0.0 { truth.min(far_m) } else { far_m };
+            });
+    }
 }
 
 impl InProcessPilot {
@@ -25,7 +51,21 @@ impl InProcessPilot {
             perception: Perception::open(config, bank)?,
             pending: None,
             last_frame_s: None,
+            true_depth: None,
         })
+    }
+
+    /// Like [`Self::open`], but the planner plans on the rendered frames' true depth (σ 0),
+    /// clipped to the far end of `bank`'s depths; the backend is opened but not run.
+    pub fn open_true_depth(config: &OnboardConfig, bank: &PsfBank) -> Result<Self, StartError> {
+        let mut pilot = Self::open(config, bank)?;
+        let (_, height, width) = bank.images.dim();
+        let far_m = bank.manifest.depths_m.last().copied().unwrap_or_default() as f32;
+        pilot.true_depth = Some(TrueDepth {
+            far_m,
+            map: DepthMap::zeros(height, width),
+        });
+        Ok(pilot)
     }
 }
 
@@ -45,8 +85,36 @@ impl Pilot for InProcessPilot {
             planner_step_s((t_s - last) as f32)
         });
         self.last_frame_s = Some(t_s);
-        let (command, _failure) = self.perception.perceive(&frame.image.view(), dt_s);
+        let (command, _failure) = match &mut self.true_depth {
+            Some(truth) => {
+                truth.fill(frame);
+                self.perception.plan_measured(&truth.map, dt_s)
+            }
+            None => self.perception.perceive(&frame.image.view(), dt_s),
+        };
         self.pending = Some(command);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use ndarray::{Array2, array};
+
+    use super::*;
+
+    #[test]
+    fn true_depth_reads_misses_and_far_surfaces_at_the_far_end() {
+        let mut truth = TrueDepth {
+            far_m: 2.5,
+            map: DepthMap::zeros(2, 2),
+        };
+        let frame = RenderedFrame {
+            image: Array2::zeros((2, 2)),
+            depth_m: array![[0.3, 1.75], [0.0, 4.0]],
+        };
+        truth.fill(&frame);
+        assert_eq!(truth.map.depth_m, array![[0.3, 1.75], [2.5, 2.5]]);
+        assert!(truth.map.sigma_m.iter().all(|&s| s == 0.0));
     }
 }
