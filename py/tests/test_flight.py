@@ -150,6 +150,33 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
     assert "--true-depth" in refused.stderr
 
 
+def test_flight_parameters_come_from_a_file_and_bad_keys_are_named(tmp_path: Path) -> None:
+    scene = wall_scene(tmp_path / "wall.json")
+    calm = tmp_path / "calm.toml"
+    calm.write_text("max_time_s = 3.0\n[vehicle]\ndrift_sd_mps = 0.0\ngust_sd_mps = 0.0\n")
+    report = tmp_path / "report"
+    done = eval_flight(
+        "--scene", str(scene), "--runs", "1", "--true-depth", "--flight-params", str(calm),
+        "--report", str(report),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    record = json.loads((report / "flights.json").read_text())
+    assert record["flight"]["vehicle"]["drift_sd_mps"] == 0.0
+    assert record["flight"]["vehicle"]["gust_sd_mps"] == 0.0
+    (flown,) = flights(report)
+    assert record["flight"]["max_time_s"] == 3.0
+    assert flown["outcome"]["kind"] == "timeout"
+    # Without disturbances, and with the box's face 1.7 m ahead (beyond Z_F) for the first
+    # half second, the vehicle flies the course exactly straight.
+    start_y = flown["track"][0]["position_m"][1]
+    assert all(p["position_m"][1] == start_y for p in flown["track"][:10])
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicle]\ngusts = 1\n")
+    refused = eval_flight("--scene", str(scene), "--runs", "1", "--flight-params", str(bad))
+    assert refused.returncode != 0
+    assert "gusts" in refused.stderr
+
+
 def test_bad_scenes_are_named(tmp_path: Path) -> None:
     done = eval_flight("--scene", "meadow", "--runs", "1")
     assert done.returncode == 2

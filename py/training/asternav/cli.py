@@ -263,6 +263,7 @@ def _eval_flight(args: argparse.Namespace) -> int:
         model=args.model,
         config=args.config,
         max_time_s=args.max_time,
+        flight_params=args.flight_params,
         binary=args.binary,
         progress=not args.quiet,
         faults=args.fault,
@@ -598,6 +599,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     flights.add_argument(
         "--max-time", type=_positive_float, default=None, help="longest flight, s (90)"
+    )
+    flights.add_argument(
+        "--flight-params",
+        type=Path,
+        default=None,
+        help="TOML overriding the flight and vehicle parameters, e.g. [vehicle] drift_sd_mps = 0 "
+        "(the keys: the 'flight' object of the simulator's JSON record)",
     )
     flights.add_argument("--binary", type=Path, default=None, help="the asternav-sim binary")
     flights.add_argument("--json", type=Path, default=None, help="summary JSON to write")

@@ -70,6 +70,8 @@ class FlightOptions:
     model: Path | None = None
     config: Path | None = None
     max_time_s: float | None = None
+    #: TOML overriding the simulator's flight and vehicle parameters (drift, gusts, ...).
+    flight_params: Path | None = None
     binary: Path | None = None
     progress: bool = True
     #: ``KIND[:PARAM]@START[+DURATION]`` faults for software-in-the-loop flights.
@@ -95,6 +97,7 @@ def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
         ("--model", options.model),
         ("-c", options.config),
         ("--max-time", options.max_time_s),
+        ("--flight-params", options.flight_params),
     ):
         if value is not None:
             command += [flag, str(value)]

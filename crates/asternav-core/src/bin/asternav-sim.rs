@@ -112,6 +112,11 @@ struct FlightArgs {
     /// Longest flight, s.
     #[arg(long)]
     max_time: Option<f64>,
+    /// A TOML file of flight parameters overriding the defaults, e.g. `[vehicle]
+    /// drift_sd_mps = 0.0` to fly without optical-flow drift (every key: the `flight`
+    /// object of the JSON record).
+    #[arg(long)]
+    flight_params: Option<PathBuf>,
     /// Where to write the flights' JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -359,7 +364,15 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
         bail!("--fault needs --sitl: faults are injected around the real runtime");
     }
     let config = runtime_config(&args.runtime)?;
-    let mut params = FlightParams::default();
+    let mut params = match &args.flight_params {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str::<FlightParams>(&text)
+                .with_context(|| format!("flight parameters {}", path.display()))?
+        }
+        None => FlightParams::default(),
+    };
     if let Some(max_time) = args.max_time {
         params.max_time_s = max_time;
     }
