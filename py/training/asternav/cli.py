@@ -583,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--true-depth",
         action="store_true",
         help="plan on the renderer's true depth instead of the backend's estimate: the "
-        "planner's own success rate, the most any perception can reach (not with --sitl)",
+        "planner's and vehicle's failures apart from perception's (not with --sitl)",
     )
     flights.add_argument(
         "--fault",

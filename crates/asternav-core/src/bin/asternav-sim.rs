@@ -100,7 +100,7 @@ struct FlightArgs {
     #[arg(long)]
     sitl: bool,
     /// In process, plan on the renderer's true depth instead of the backend's estimate: the
-    /// planner's and vehicle's own success rate, the most any perception can reach.
+    /// planner's and vehicle's failures apart from perception's.
     #[arg(long, conflicts_with = "sitl")]
     true_depth: bool,
     #[command(flatten)]

@@ -3,8 +3,8 @@
 //! on each rendered frame in simulated time, without threads, sockets or waiting.
 //!
 //! With [`InProcessPilot::open_true_depth`] the planner plans on the renderer's true depth
-//! instead, as a perfect depth network would report it, so a flight's outcome measures the
-//! planner and the vehicle alone: the success rate any perception can at best reach.
+//! instead, as an exact depth network would report it (σ = 0), so a flight's outcome
+//! measures the planner and the vehicle apart from perception's errors.
 
 use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;

@@ -14,7 +14,8 @@
 //! - **gusts**: the residual velocity error wind gusts leave before the controller rejects
 //!   them, faster and in all three axes (weaker vertically).
 //!
-//! The heading stays where the flight starts: the planner commands translation only.
+//! The heading stays where the flight starts, as Copter holds it with `WP_YAW_BEHAVIOR = 0`
+//! (deploy/README.md): the planner commands translation only.
 
 use nalgebra::Vector3;
 use rand::SeedableRng;
