@@ -64,7 +64,7 @@ class FlightOptions:
     runs: int
     seed: int
     sitl: bool = False
-    #: Plan on the renderer's true depth: the planner's own success rate (in-process only).
+    #: Plan on the renderer's true depth, apart from perception's errors (in-process only).
     true_depth: bool = False
     backend: str | None = None
     model: Path | None = None
