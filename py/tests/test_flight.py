@@ -131,9 +131,12 @@ def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
 def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> None:
     scene = wall_scene(tmp_path / "wall.json")
     out, report = tmp_path / "summary.json", tmp_path / "report"
+    # No backend runs on true depth, so none is opened: a model that is not there is fine.
+    absent_model = tmp_path / "absent.onnx"
     done = eval_flight(
         "--scene", str(scene), "--runs", "2", "--seed", "3", "--max-time", "20",
-        "--true-depth", "--json", str(out), "--report", str(report),
+        "--true-depth", "--model", str(absent_model), "--json", str(out),
+        "--report", str(report),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     summary = json.loads(out.read_text())
@@ -148,6 +151,9 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
     refused = eval_flight("--scene", str(scene), "--runs", "1", "--sitl", "--true-depth")
     assert refused.returncode != 0
     assert "--true-depth" in refused.stderr
+    needs_model = eval_flight("--scene", str(scene), "--runs", "1", "--model", str(absent_model))
+    assert needs_model.returncode != 0
+    assert "absent.onnx" in needs_model.stderr
 
 
 def test_flight_parameters_come_from_a_file_and_bad_keys_are_named(tmp_path: Path) -> None:

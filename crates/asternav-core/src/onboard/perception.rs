@@ -12,7 +12,7 @@ use super::inference::DepthBackend;
 use super::pipeline::{Failsafe, StartError, depth_failure};
 use crate::bank::PsfBank;
 use crate::depth::DepthMap;
-use crate::planner::{Intrinsics, Plan, Planner, PlannerError, PlannerInput, VelocityCommand};
+use crate::planner::{Intrinsics, Plan, Planner, PlannerInput, VelocityCommand};
 
 /// The planner's time step for the first frame, s (a 20 Hz camera's period).
 pub const FIRST_FRAME_STEP_S: f32 = 0.05;
@@ -115,33 +115,7 @@ impl Perception {
             DepthBackend::Asternet(_) => PlannerInput::Depth(&self.depth),
             DepthBackend::Dog(dog) => PlannerInput::Foreground(dog.foreground().view()),
         };
-        let planned = self.planner.plan(input, dt_s);
-        self.command_of(planned)
-    }
-
-    /// Plans on a depth map measured elsewhere instead of the backend's estimate: the
-    /// simulator's true depth, to measure the planner apart from perception.
-    pub fn plan_measured(
-        &mut self,
-        depth: &DepthMap,
-        dt_s: f32,
-    ) -> (VelocityCommand, Option<Failsafe>) {
-        let planned = self.planner.plan(PlannerInput::Depth(depth), dt_s);
-        self.command_of(planned)
-    }
-
-    fn command_of(
-        &mut self,
-        planned: Result<Plan, PlannerError>,
-    ) -> (VelocityCommand, Option<Failsafe>) {
-        match planned {
-            Ok(plan) => (plan.command, None),
-            Err(e) => {
-                tracing::error!("planner: {e}");
-                self.planner.reset();
-                (VelocityCommand::HOLD, Some(Failsafe::InferenceFailed))
-            }
-        }
+        plan_or_hold(&mut self.planner, input, dt_s)
     }
 
     /// [`Self::estimate`] then [`Self::plan`].
@@ -152,6 +126,23 @@ impl Perception {
     ) -> (VelocityCommand, Option<Failsafe>) {
         let estimate = self.estimate(image);
         self.plan(estimate, dt_s)
+    }
+}
+
+/// Plans on `input`, `dt_s` after the previous frame; a planner error resets the planner and
+/// holds, as any failed frame does.
+pub fn plan_or_hold(
+    planner: &mut Planner,
+    input: PlannerInput<'_>,
+    dt_s: f32,
+) -> (VelocityCommand, Option<Failsafe>) {
+    match planner.plan(input, dt_s) {
+        Ok(Plan { command, .. }) => (command, None),
+        Err(e) => {
+            tracing::error!("planner: {e}");
+            planner.reset();
+            (VelocityCommand::HOLD, Some(Failsafe::InferenceFailed))
+        }
     }
 }
 

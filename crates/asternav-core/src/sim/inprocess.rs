@@ -2,26 +2,37 @@
 //! in ONNX Runtime or the DoG path, then the planner, with the same fail-safe verdicts) runs
 //! on each rendered frame in simulated time, without threads, sockets or waiting.
 //!
-//! With [`InProcessPilot::open_true_depth`] the planner plans on the renderer's true depth
-//! instead, as an exact depth network would report it (σ = 0), so a flight's outcome
-//! measures the planner and the vehicle apart from perception's errors.
+//! With [`InProcessPilot::open_true_depth`] a bare planner plans on the renderer's true
+//! depth instead, as an exact depth network would report it (σ = 0), so a flight's outcome
+//! measures the planner and the vehicle apart from perception's errors; no backend is
+//! opened, so no model or ONNX Runtime is needed.
 
 use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;
 use crate::bank::PsfBank;
 use crate::depth::DepthMap;
 use crate::onboard::config::OnboardConfig;
-use crate::onboard::perception::{FIRST_FRAME_STEP_S, Perception, planner_step_s};
+use crate::onboard::perception::{
+    FIRST_FRAME_STEP_S, Perception, intrinsics_of, plan_or_hold, planner_step_s,
+};
 use crate::onboard::pipeline::StartError;
-use crate::planner::VelocityCommand;
+use crate::planner::{Planner, PlannerInput, VelocityCommand};
 
 /// Perception and planner in this process.
 #[derive(Debug)]
 pub struct InProcessPilot {
-    perception: Perception,
+    depth_source: DepthSource,
     pending: Option<VelocityCommand>,
     last_frame_s: Option<f64>,
-    true_depth: Option<TrueDepth>,
+}
+
+/// Where the planner's depth comes from.
+#[derive(Debug)]
+enum DepthSource {
+    /// The configured backend, through the runtime's own perception step.
+    Backend(Perception),
+    /// The renderer, read by a bare planner.
+    Truth { planner: Planner, truth: TrueDepth },
 }
 
 /// The renderer's depth as a perfect network would report it.
@@ -47,31 +58,38 @@ impl TrueDepth {
 impl InProcessPilot {
     /// Opens the configured backend and planner for `bank`'s camera.
     pub fn open(config: &OnboardConfig, bank: &PsfBank) -> Result<Self, StartError> {
-        Ok(Self {
-            perception: Perception::open(config, bank)?,
-            pending: None,
-            last_frame_s: None,
-            true_depth: None,
-        })
+        let perception = Perception::open(config, bank)?;
+        Ok(Self::with(DepthSource::Backend(perception)))
     }
 
-    /// Like [`Self::open`], but the planner plans on the rendered frames' true depth (σ 0),
-    /// clipped to the far end of `bank`'s depths; the backend is opened but not run.
+    /// Opens the configured planner alone, to plan on the rendered frames' true depth (σ 0)
+    /// clipped to the far end of `bank`'s depths.
     pub fn open_true_depth(config: &OnboardConfig, bank: &PsfBank) -> Result<Self, StartError> {
-        let mut pilot = Self::open(config, bank)?;
+        let planner = Planner::new(config.planner.clone(), intrinsics_of(bank))?;
         let (_, height, width) = bank.images.dim();
         let far_m = bank.manifest.depths_m.last().copied().unwrap_or_default() as f32;
-        pilot.true_depth = Some(TrueDepth {
+        let truth = TrueDepth {
             far_m,
             map: DepthMap::zeros(height, width),
-        });
-        Ok(pilot)
+        };
+        Ok(Self::with(DepthSource::Truth { planner, truth }))
+    }
+
+    fn with(depth_source: DepthSource) -> Self {
+        Self {
+            depth_source,
+            pending: None,
+            last_frame_s: None,
+        }
     }
 }
 
 impl Pilot for InProcessPilot {
     fn begin_flight(&mut self) {
-        self.perception.reset();
+        match &mut self.depth_source {
+            DepthSource::Backend(perception) => perception.reset(),
+            DepthSource::Truth { planner, .. } => planner.reset(),
+        }
         self.pending = None;
         self.last_frame_s = None;
     }
@@ -85,12 +103,12 @@ impl Pilot for InProcessPilot {
             planner_step_s((t_s - last) as f32)
         });
         self.last_frame_s = Some(t_s);
-        let (command, _failure) = match &mut self.true_depth {
-            Some(truth) => {
+        let (command, _failure) = match &mut self.depth_source {
+            DepthSource::Backend(perception) => perception.perceive(&frame.image.view(), dt_s),
+            DepthSource::Truth { planner, truth } => {
                 truth.fill(frame);
-                self.perception.plan_measured(&truth.map, dt_s)
+                plan_or_hold(planner, PlannerInput::Depth(&truth.map), dt_s)
             }
-            None => self.perception.perceive(&frame.image.view(), dt_s),
         };
         self.pending = Some(command);
         Ok(())
