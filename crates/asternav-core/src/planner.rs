@@ -10,7 +10,10 @@
 //!   projected to a point p at that cautious depth z, pushes with −(p / z) / z²; the summed
 //!   push, per pixel of the frame, is added to a unit pull straight ahead.
 //! - **Foreground mask** (the classical DoG path): when the central window holds
-//!   foreground, steer toward the centroid of the largest free region (PeAR's rule).
+//!   foreground, steer toward the centroid of the largest free region (PeAR's rule). A
+//!   free region of no more than `min_foreground_fraction` of the frame is a speck of the
+//!   mask, not a way through; with no other, the vehicle stops and slides right by
+//!   [`WEAK_DODGE_SHARE`] of `max_lateral_mps`.
 //!
 //! The push alone has a blind spot: a centred, symmetric obstacle pushes equally both ways
 //! and cancels. So in depth mode, when the central window is blocked and the push is weaker
@@ -748,7 +751,7 @@ impl Planner {
                 cautious_depth_m(depth_m, sigma_m, caution_sigmas)
                     .is_some_and(|z_m| z_m >= foreground_depth_m)
             };
-            if let Some(dodge) = self.free_space_dodge(free) {
+            if let Some(dodge) = self.free_space_dodge(free, 0.0) {
                 scene.dodge = dodge;
             }
         }
@@ -772,11 +775,19 @@ impl Planner {
             brake: false,
             lateral_limits_mps: (f64::INFINITY, f64::INFINITY),
         };
-        // PeAR steers only when the way ahead is blocked.
+        // PeAR steers only when the way ahead is blocked. The DoG mask scores a window of
+        // a few dots, so a near face can leave a speck of free pixels where the window
+        // holds fewer dots (at a frame's edge); steering toward it sent flights into the
+        // floor. Only a free region beyond a speck is a way through; with none, the
+        // vehicle stops and slides right, as on a tie, rather than hover for ever.
         if self.is_blocked(central_pixels) {
-            match self.free_space_dodge(|row, column| !mask[[row, column]]) {
+            let speck_share = self.config.min_foreground_fraction;
+            match self.free_space_dodge(|row, column| !mask[[row, column]], speck_share) {
                 Some(dodge) => scene.dodge = dodge,
-                None => scene.brake = true,
+                None => {
+                    scene.brake = true;
+                    scene.dodge[0] = self.weak_sidestep(true);
+                }
             }
         }
         scene
@@ -786,9 +797,13 @@ impl Planner {
     /// image offset ((u − c_x)/f_x, (v − c_y)/f_y) times `free_space_gain`. A steer weaker
     /// than [`WEAK_DODGE_SHARE`] gets that share of `max_lateral_mps` sideways, on the
     /// centroid's side (right when it is exactly centred), keeping its vertical part.
-    /// `None` when no pixel is free.
-    fn free_space_dodge(&mut self, is_free: impl Fn(usize, usize) -> bool) -> Option<[f64; 2]> {
-        let (row, column) = self.largest_free_centroid(is_free)?;
+    /// `None` when no free region covers more than `speck_share` of the frame.
+    fn free_space_dodge(
+        &mut self,
+        is_free: impl Fn(usize, usize) -> bool,
+        speck_share: f64,
+    ) -> Option<[f64; 2]> {
+        let (row, column) = self.largest_free_centroid(is_free, speck_share)?;
         let intrinsics = &self.intrinsics;
         let offset = [
             (column - intrinsics.cx_px) / intrinsics.fx_px,
@@ -796,17 +811,24 @@ impl Planner {
         ];
         let mut dodge = offset.map(|o| self.config.free_space_gain * o);
         if self.limit_share(dodge) < WEAK_DODGE_SHARE {
-            let config = &self.config;
-            let sidestep = WEAK_DODGE_SHARE * config.max_lateral_mps / config.forward_speed_mps;
             // The side comes from the centroid itself: with a zero gain the dodge is ±0 and
             // says nothing (a −0.0 once sent a sidestep toward the obstacle).
-            dodge[0] = if offset[0] < 0.0 { -sidestep } else { sidestep };
+            dodge[0] = self.weak_sidestep(offset[0] >= 0.0);
         }
         Some(dodge)
     }
 
+    /// The sidestep of a weak steer, per m/s of cruise: [`WEAK_DODGE_SHARE`] of
+    /// `max_lateral_mps`, to the right or the left.
+    fn weak_sidestep(&self, to_right: bool) -> f64 {
+        let config = &self.config;
+        let sidestep = WEAK_DODGE_SHARE * config.max_lateral_mps / config.forward_speed_mps;
+        if to_right { sidestep } else { -sidestep }
+    }
+
     /// The (row, column) centroid of the largest 4-connected region of pixels where
-    /// `is_free(row, column)`, or `None` when no pixel is free. Of regions of equal size the
+    /// `is_free(row, column)`, or `None` when no region covers more than `speck_share` of
+    /// the frame (with 0, when no pixel is free). Of regions of equal size the
     /// one whose centroid lies farthest right wins (then the first in raster order), so a
     /// mirror-symmetric scene is dodged to the right, the same way every frame.
     ///
@@ -816,6 +838,7 @@ impl Planner {
     fn largest_free_centroid(
         &mut self,
         is_free: impl Fn(usize, usize) -> bool,
+        speck_share: f64,
     ) -> Option<(f64, f64)> {
         let (full_height, full_width) = (self.intrinsics.height_px, self.intrinsics.width_px);
         let step = full_width.div_ceil(FREE_SPACE_MAX_COLUMNS).max(1);
@@ -864,7 +887,9 @@ impl Planner {
                 best = Some((count, row_sum, column_sum));
             }
         }
-        best.map(|(count, row_sum, column_sum)| (row_sum / count as f64, column_sum / count as f64))
+        let speck_cells = speck_share * (height * width) as f64;
+        best.filter(|&(count, _, _)| count as f64 > speck_cells)
+            .map(|(count, row_sum, column_sum)| (row_sum / count as f64, column_sum / count as f64))
     }
 
     /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre (zero

@@ -569,7 +569,7 @@ fn foreground_mode_picks_the_largest_free_region() {
 }
 
 #[test]
-fn foreground_mode_flies_on_when_the_centre_is_clear_and_stops_when_all_is_blocked() {
+fn foreground_mode_flies_on_when_the_centre_is_clear_and_slides_when_all_is_blocked() {
     let mut mask = Array2::from_elem((48, 64), false);
     // Foreground outside the central window (columns 19..45) is no reason to dodge.
     mask.slice_mut(s![.., ..8]).fill(true);
@@ -582,9 +582,28 @@ fn foreground_mode_flies_on_when_the_centre_is_clear_and_stops_when_all_is_block
             down_mps: 0.0
         }
     );
-    // No free region anywhere: hover rather than creep on at blocked_speed_fraction.
-    let plan = plan_mask(PlannerConfig::default(), &Array2::from_elem((48, 64), true));
-    assert_eq!(plan.target, VelocityCommand::HOLD, "{plan:?}");
+    // No free region anywhere: stop rather than creep on at blocked_speed_fraction, and
+    // slide right at a tenth of the 1 m/s limit rather than hover for ever.
+    let slide = VelocityCommand {
+        forward_mps: 0.0,
+        right_mps: 0.1,
+        down_mps: 0.0,
+    };
+    let mut blocked = Array2::from_elem((48, 64), true);
+    let plan = plan_mask(PlannerConfig::default(), &blocked);
+    assert_eq!(plan.target, slide, "{plan:?}");
+    // A free speck (4 px of 3072, under the 0.2 % min_foreground_fraction) in the bottom
+    // corner is no way through: no steer down toward it.
+    blocked.slice_mut(s![46.., 62..]).fill(false);
+    let plan = plan_mask(PlannerConfig::default(), &blocked);
+    assert_eq!(plan.target, slide, "{plan:?}");
+    // Twice that (8 px) is a region, and PeAR steers toward it: right and down.
+    blocked.slice_mut(s![44.., 62..]).fill(false);
+    let plan = plan_mask(PlannerConfig::default(), &blocked);
+    assert!(
+        plan.target.right_mps > 0.1 && plan.target.down_mps > 0.0,
+        "{plan:?}"
+    );
 }
 
 /// A pole over `columns` of every row at 1 m, the rest open at 3 m.
