@@ -775,9 +775,9 @@ impl Planner {
             brake: false,
             lateral_limits_mps: (f64::INFINITY, f64::INFINITY),
         };
-        // PeAR steers only when the way ahead is blocked. The DoG mask scores a window of
-        // a few dots, so a near face can leave a speck of free pixels where the window
-        // holds fewer dots (at a frame's edge); steering toward it sent flights into the
+        // PeAR steers only when the way ahead is blocked. The DoG mask of a face that fills
+        // the view can still leave a speck of free pixels (12, at the bottom edge, in a
+        // measured frame 0.7 m before a box); steering toward it sent flights into the
         // floor. Only a free region beyond a speck is a way through; with none, the
         // vehicle stops and slides right, as on a tie, rather than hover for ever.
         if self.is_blocked(central_pixels) {
