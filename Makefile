@@ -21,8 +21,8 @@ FLIGHT_RUNS ?= 5
 ORT_LIB = $(abspath $(shell ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | tail -n 1))
 
 .PHONY: help install system-deps run banks preview evaluate onboard onboard-release fly flight \
-	flight-table figures dataset bench bench-onboard soak model fig8 fuzz test test-rust test-python \
-	lint
+	flight-table figures dataset bench bench-onboard soak model aperture-study fig8 fuzz test \
+	test-rust test-python lint
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -103,6 +103,10 @@ model: install ## train, export and evaluate the lite model from scratch (about 
 
 figures: install ## the paper's benchtop Figs. 6, 7, 8 and 10 (asternav eval bench, about 5 min); out/figures
 	$(BIN)/asternav eval bench --json $(OUT)/figures/figures.json --report $(OUT)/figures
+
+aperture-study: install ## the aperture comparison: one recipe trained on each aperture, 3 seeds (~1 h on 2 cores); out/aperture-study
+	$(BIN)/asternav study apertures --config configs/aperture-study.toml --seeds 3 \
+		--out $(OUT)/aperture-study
 
 FIG8 := $(OUT)/fig8
 FIG8_EVAL := --bank $(OUT)/banks/coded --count 128 --synth-config configs/synth-physical.toml --quiet

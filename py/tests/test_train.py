@@ -58,7 +58,9 @@ def test_defaults_are_the_papers_recipe() -> None:
     assert config.data.train_count == 100_000
 
 
-@pytest.mark.parametrize("name", ["asternet.toml", "asternet-lite.toml", "smoke.toml"])
+@pytest.mark.parametrize(
+    "name", ["asternet.toml", "asternet-lite.toml", "smoke.toml", "aperture-study.toml"]
+)
 def test_shipped_configs_load(name: str) -> None:
     config = train.load_config(REPO / "configs" / name)
     assert config.model.name in ("asternet", "lite")

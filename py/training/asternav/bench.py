@@ -190,21 +190,30 @@ def fig8(options: BenchOptions, measure: Measure) -> dict[str, Any]:
     }
 
 
+def displaced_emitter_pose(
+    shift_mm: Sequence[float], rotation_deg: Sequence[float]
+) -> dict[str, list[float]]:
+    """The projector pose ``shift_mm`` (x, y, z) and ``rotation_deg`` (roll, pitch, yaw)
+    away from the nominal one, as ``optics.simulate_bank(projector={"pose": ...})`` takes it."""
+    nominal = optics.default_config()["projector"]["pose"]
+    return {
+        "translation_m": [
+            t + s / 1000 for t, s in zip(nominal["translation_m"], shift_mm, strict=True)
+        ],
+        "rotation_rpy_rad": [
+            r + math.radians(d)
+            for r, d in zip(nominal["rotation_rpy_rad"], rotation_deg, strict=True)
+        ],
+    }
+
+
 def fig10(options: BenchOptions, measure: Measure) -> dict[str, Any]:
     if "coded" not in options.models:
         return {}
     path = options.models["coded"]
-    nominal = optics.default_config()["projector"]["pose"]
     rows = {}
     for name, shift_mm, rotation_deg in EMITTER_POSES:
-        translation = [
-            t + s / 1000 for t, s in zip(nominal["translation_m"], shift_mm, strict=True)
-        ]
-        rotation = [
-            r + math.radians(d)
-            for r, d in zip(nominal["rotation_rpy_rad"], rotation_deg, strict=True)
-        ]
-        pose = {"translation_m": translation, "rotation_rpy_rad": rotation}
+        pose = displaced_emitter_pose(shift_mm, rotation_deg)
         bank = optics.simulate_bank("coded", projector={"pose": pose})
         metrics = measure(f"emitter {name}", _model, options, path, bank)
         rows[name] = {

@@ -292,6 +292,26 @@ def _aperture_model(text: str) -> tuple[str, Path]:
     return aperture, Path(path)
 
 
+def _study_apertures(args: argparse.Namespace) -> int:
+    from asternav import study
+
+    options = study.StudyOptions(
+        config=args.config,
+        out=args.out,
+        seeds=args.seeds,
+        apertures=[a.strip() for a in args.apertures.split(",") if a.strip()],
+        overrides=args.set,
+        psf_model=args.psf_model,
+        count=args.count,
+        benchtop_frames=args.benchtop_frames,
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    summary = study.run(options)
+    print(study.markdown(summary), end="")
+    return 0
+
+
 def _eval_bench(args: argparse.Namespace) -> int:
     from asternav import bench
 
@@ -664,6 +684,45 @@ def build_parser() -> argparse.ArgumentParser:
     soak.add_argument("--binary", type=Path, default=None, help="the asternav-sim binary")
     soak.add_argument("--quiet", action="store_true", help="no progress bar")
     soak.set_defaults(run=_eval_soak)
+
+    studies = commands.add_parser(
+        "study", help="experiments that train several models (needs the train extra)"
+    )
+    study_commands = studies.add_subparsers(dest="study", required=True)
+    apertures = study_commands.add_parser(
+        "apertures",
+        help="train one recipe on the coded, open and pinhole banks, several seeds each",
+        description="Trains the recipe on each aperture's bank with --seeds seeds and reports "
+        "the mean and sd of the held-out, benchtop and unseen-emitter-pose l1 per aperture, "
+        "and the coded camera's margins (study.md, study.json, study.png in --out). An "
+        "interrupted study resumes where it stopped.",
+    )
+    apertures.add_argument(
+        "--config",
+        type=Path,
+        required=True,
+        help="training recipe TOML (configs/aperture-study.toml)",
+    )
+    apertures.add_argument("--out", type=Path, required=True, help="study folder")
+    apertures.add_argument("--seeds", type=_positive_int, default=3, help="seeds per aperture (3)")
+    apertures.add_argument(
+        "--apertures", default="coded,open,pinhole", help="which (default coded,open,pinhole)"
+    )
+    apertures.add_argument(
+        "--psf-model", choices=["geometric", "wave"], default="geometric", help="PSF model"
+    )
+    apertures.add_argument(
+        "--count", type=_positive_int, default=64, help="frames per measurement (64)"
+    )
+    apertures.add_argument(
+        "--benchtop-frames", type=_positive_int, default=2, help="frames per (Z_F, Z_B) pair"
+    )
+    apertures.add_argument("--threads", type=_positive_int, default=None, help="ORT threads")
+    apertures.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="recipe override"
+    )
+    apertures.add_argument("--quiet", action="store_true", help="no progress bar")
+    apertures.set_defaults(run=_study_apertures)
 
     compare = commands.add_parser(
         "compare", help="table and bar chart of several `asternav eval --json` results"

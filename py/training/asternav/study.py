@@ -1,0 +1,360 @@
+"""``asternav study apertures``: the aperture comparison of issue 4 as one resumable command.
+
+One training recipe (an ``asternav train`` config) is trained on the coded, open and
+pinhole banks, with several seeds each, and every run is measured the same way:
+
+- **held-out:** frames of the training distribution from one test seed that no training
+  seed draws (:data:`asternav.evaluate.DEFAULT_TEST_SEED`), l1 and % l1;
+- **benchtop:** the paper's Fig. 6 layout (left half at Z_F, right half at Z_B), mean l1
+  over every Z_F < Z_B pair of bank planes;
+- **unseen emitter pose:** frames with the dots where the projector puts them (no crops
+  or flips, as in Fig. 10) from a bank whose emitter sits at :data:`UNSEEN_EMITTER_SHIFT_MM`
+  and :data:`UNSEEN_EMITTER_ROTATION_DEG` from the nominal pose, which training never saw.
+
+Every bank comes from :func:`asternav.optics.simulate_bank` with the same projector,
+exposure and sensor, so the apertures share one photon budget and one noise model (shot
+and read noise included): a smaller aperture simply gathers fewer photons. Seed ``k``
+trains with ``run.seed = data.seed = k``, so seeds differ in initial weights, batch order
+and training images.
+
+The ``--out`` folder holds ``banks/NAME/`` (each bank, checked against a fresh simulation
+on every call), ``runs/APERTURE-seedK/`` (an ``asternav train`` run folder plus
+``model.onnx`` and ``result.json``), and the summary: ``study.json``, ``study.md`` and
+``study.png``. A run with a ``result.json`` is not redone and an interrupted one resumes
+from its checkpoint, so an interrupted study continues where it stopped; a run folder
+whose recipe differs from the one given is refused rather than mixed in.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from asternav import bench, evaluate, optics
+
+#: The emitter of the unseen-pose frames: displaced (x, y, z in mm) and rotated (roll,
+#: pitch, yaw in degrees) from the nominal pose, 30 mm right of the camera.
+UNSEEN_EMITTER_SHIFT_MM = (12.0, 8.0, 0.0)
+UNSEEN_EMITTER_ROTATION_DEG = (4.0, 0.0, 2.0)
+
+#: What each run reports, in the order of the tables: (key, label, unit).
+METRICS = (
+    ("held_out_l1_m", "held-out l1", "m"),
+    ("held_out_l1_pct", "held-out % l1", "%"),
+    ("benchtop_l1_m", "benchtop l1", "m"),
+    ("unseen_pose_l1_m", "unseen-pose l1", "m"),
+    ("unseen_pose_l1_pct", "unseen-pose % l1", "%"),
+)
+
+
+@dataclass
+class StudyOptions:
+    """What ``asternav study apertures`` trains and measures."""
+
+    config: Path
+    out: Path
+    seeds: int = 3
+    apertures: Sequence[str] = bench.APERTURES
+    overrides: Sequence[str] = ()
+    psf_model: optics.PsfModelName = "geometric"
+    test_seed: int = evaluate.DEFAULT_TEST_SEED
+    count: int = 64
+    benchtop_frames: int = 2
+    threads: int | None = None
+    depths_m: Sequence[float] | None = None
+    """Bank planes (default: the optics config's); fewer make quicker banks for tests."""
+    progress: bool = True
+    banks: dict[str, tuple[Path, optics.Bank]] = field(default_factory=dict)
+
+    def bank(self, aperture: str, *, unseen_pose: bool = False) -> tuple[Path, optics.Bank]:
+        """The aperture's bank (at the nominal or the unseen emitter pose) and its folder."""
+        name = f"{aperture}-unseen-pose" if unseen_pose else aperture
+        if name not in self.banks:
+            projector = None
+            if unseen_pose:
+                pose = bench.displaced_emitter_pose(
+                    UNSEEN_EMITTER_SHIFT_MM, UNSEEN_EMITTER_ROTATION_DEG
+                )
+                projector = {"pose": pose}
+            bank = optics.simulate_bank(
+                aperture,
+                model=self.psf_model,
+                depths_m=None if self.depths_m is None else list(self.depths_m),
+                projector=projector,
+            )
+            self.banks[name] = (_keep_bank(bank, self.out / "banks" / name), bank)
+        return self.banks[name]
+
+
+def _keep_bank(bank: optics.Bank, folder: Path) -> Path:
+    """Saves ``bank`` in ``folder`` unless the same bank is there already; a different
+    one there means the study's runs were trained on another bank, so it is refused."""
+    if folder.exists():
+        kept = optics.load_bank(folder)
+        if kept.sha256 != bank.sha256:
+            raise optics.ConfigError(
+                f"{folder} holds bank {kept.sha256[:12]}, but the optics now simulate "
+                f"{bank.sha256[:12]}: this study's runs used another bank; give a new --out"
+            )
+        return folder
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    bank.save(folder)
+    return folder
+
+
+def _recipe(options: StudyOptions, aperture: str, seed: int, run_dir: Path) -> Any:
+    """The run's training config; refused when the run folder was trained on another."""
+    from asternav import train
+
+    bank_dir, _ = options.bank(aperture)
+    overrides = [*options.overrides, f"data.bank={bank_dir}", f"run.seed={seed}"]
+    overrides.append(f"data.seed={seed}")
+    if not options.progress:
+        overrides.append("run.progress=false")
+    config = train.load_config(options.config, overrides)
+    saved = run_dir / "config.toml"
+    if saved.exists():
+        differences = [
+            key
+            for key in train.config_differences(train.load_config(saved), config)
+            if key not in train.RESUMABLE_CHANGES
+        ]
+        if differences:
+            raise optics.ConfigError(
+                f"{run_dir} was trained with another recipe ({', '.join(differences)} "
+                "differ); give a new --out or delete the run folder"
+            )
+    return config
+
+
+def _train_run(config: Any, run_dir: Path) -> dict[str, Any]:
+    """Trains (or resumes) one run and exports its best checkpoint to ``model.onnx``."""
+    from asternav import export, train
+
+    summary = train.train(config, run_dir, resume=(run_dir / "ckpt.pt").exists())
+    best = run_dir / "best.pt"
+    export.export(best if best.exists() else run_dir / "ckpt.pt", run_dir / "model.onnx")
+    return summary
+
+
+def _measure(options: StudyOptions, aperture: str, model: Path) -> dict[str, float]:
+    _, bank = options.bank(aperture)
+    held_out = evaluate.evaluate_model(
+        model,
+        bank,
+        seed=options.test_seed,
+        count=options.count,
+        benchtop_frames=options.benchtop_frames,
+        threads=options.threads,
+    ).metrics
+    _, unseen_bank = options.bank(aperture, unseen_pose=True)
+    unseen = evaluate.evaluate_model(
+        model,
+        unseen_bank,
+        seed=options.test_seed,
+        count=options.count,
+        synth_overrides=bench.PHYSICAL,
+        allow_other_bank=True,
+        benchtop_frames=options.benchtop_frames,
+        threads=options.threads,
+    ).metrics
+    return {
+        "held_out_l1_m": float(held_out["l1_m"]),
+        "held_out_l1_pct": float(held_out["l1_pct"]),
+        "benchtop_l1_m": float(held_out["benchtop"]["mean_l1_m"]),
+        "unseen_pose_l1_m": float(unseen["l1_m"]),
+        "unseen_pose_l1_pct": float(unseen["l1_pct"]),
+    }
+
+
+def _run_one(options: StudyOptions, aperture: str, seed: int) -> dict[str, Any]:
+    run_dir = options.out / "runs" / f"{aperture}-seed{seed}"
+    config = _recipe(options, aperture, seed, run_dir)
+    result_path = run_dir / "result.json"
+    if result_path.exists():
+        kept: dict[str, Any] = json.loads(result_path.read_text())
+        return kept
+    summary = _train_run(config, run_dir)
+    result = {
+        "aperture": aperture,
+        "seed": seed,
+        **_measure(options, aperture, run_dir / "model.onnx"),
+        "train_steps": int(summary["step"]),
+        "train_wall_s": float(summary["wall_s"]),
+        "best_val_l1_pct": summary["best_val_l1_pct"],
+    }
+    result_path.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _mean_sd(values: Sequence[float]) -> dict[str, float]:
+    """Mean and sample standard deviation (n - 1; 0 for a single value)."""
+    array = np.asarray(values, dtype=np.float64)
+    sd = float(array.std(ddof=1)) if len(array) > 1 else 0.0
+    return {"mean": float(array.mean()), "sd": sd}
+
+
+def summarise(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per aperture, the mean ± sd of every metric over its seeds; and for coded against
+    each other aperture, the margin of the means (:func:`asternav.bench.margin`: how much
+    lower coded's error is) and whether the two mean ± sd intervals are apart."""
+    apertures: dict[str, Any] = {}
+    for aperture in dict.fromkeys(r["aperture"] for r in results):
+        runs = [r for r in results if r["aperture"] == aperture]
+        apertures[aperture] = {
+            "seeds": [int(r["seed"]) for r in runs],
+            **{key: _mean_sd([float(r[key]) for r in runs]) for key, _, _ in METRICS},
+        }
+    margins: dict[str, Any] = {}
+    if "coded" in apertures:
+        coded = apertures["coded"]
+        for other in (a for a in apertures if a != "coded"):
+            theirs = apertures[other]
+            margins[other] = {
+                key: {
+                    "margin": bench.margin(coded[key]["mean"], theirs[key]["mean"]),
+                    "apart": abs(coded[key]["mean"] - theirs[key]["mean"])
+                    > coded[key]["sd"] + theirs[key]["sd"],
+                }
+                for key, _, _ in METRICS
+            }
+    ordering = sorted(apertures, key=lambda a: apertures[a]["held_out_l1_m"]["mean"])
+    return {"apertures": apertures, "coded_margin_over": margins, "ordering_held_out": ordering}
+
+
+def run(options: StudyOptions) -> dict[str, Any]:
+    """Trains and measures every (aperture, seed) run not done yet; returns the summary."""
+    from tqdm import tqdm
+
+    if options.seeds < 1:
+        raise optics.ConfigError(f"--seeds must be at least 1, got {options.seeds}")
+    unknown = [a for a in options.apertures if a not in bench.APERTURES]
+    if unknown or not options.apertures:
+        raise optics.ConfigError(
+            f"--apertures takes some of {', '.join(bench.APERTURES)}, got "
+            f"{', '.join(options.apertures) or 'none'}"
+        )
+    plan = [(a, s) for a in options.apertures for s in range(options.seeds)]
+    results = []
+    with tqdm(total=len(plan), unit="run", desc="study", disable=not options.progress) as bar:
+        for aperture, seed in plan:
+            bar.set_postfix_str(f"{aperture} seed {seed}")
+            results.append(_run_one(options, aperture, seed))
+            bar.update(1)
+    summary = {
+        "recipe": str(options.config),
+        "overrides": list(options.overrides),
+        "psf_model": options.psf_model,
+        "test_seed": options.test_seed,
+        "count": options.count,
+        "unseen_emitter_shift_mm": list(UNSEEN_EMITTER_SHIFT_MM),
+        "unseen_emitter_rotation_deg": list(UNSEEN_EMITTER_ROTATION_DEG),
+        "runs": results,
+        **summarise(results),
+    }
+    write(summary, options.out)
+    return summary
+
+
+def _cell(stats: Mapping[str, float], unit: str) -> str:
+    digits = 1 if unit == "%" else 3
+    return f"{stats['mean']:.{digits}f} ± {stats['sd']:.{digits}f}"
+
+
+def markdown(summary: Mapping[str, Any]) -> str:
+    """The report: mean ± sd per aperture, the margins, and every run."""
+    apertures = summary["apertures"]
+    seeds = max(len(a["seeds"]) for a in apertures.values())
+    shift = ", ".join(f"{v:g}" for v in summary["unseen_emitter_shift_mm"])
+    rotation = ", ".join(f"{v:g}" for v in summary["unseen_emitter_rotation_deg"])
+    lines = [
+        f"# Aperture study: {summary['recipe']}, {seeds} seeds per aperture",
+        "",
+        f"{summary['psf_model']} PSFs; {summary['count']} held-out frames of seed "
+        f"{summary['test_seed']} per measurement. Unseen emitter pose: shifted ({shift}) mm "
+        f"and rotated (roll, pitch, yaw) ({rotation})° from the nominal pose.",
+        "",
+        "| aperture | " + " | ".join(f"{label} ({unit})" for _, label, unit in METRICS) + " |",
+        "|---|" + "---|" * len(METRICS),
+    ]
+    for aperture, stats in apertures.items():
+        cells = " | ".join(_cell(stats[key], unit) for key, _, unit in METRICS)
+        lines.append(f"| {aperture} | {cells} |")
+    lines += ["", f"Best first by held-out l1: {', '.join(summary['ordering_held_out'])}.", ""]
+    margins = summary["coded_margin_over"]
+    if margins:
+        lines += [
+            "How much lower the coded camera's mean error is (negative: higher); "
+            "'within noise' where the two mean ± sd intervals overlap. The paper: "
+            f"{bench.PAPER_MARGIN_OVER_OPEN:.1%} lower than open and "
+            f"{bench.PAPER_MARGIN_OVER_PINHOLE:.1%} lower than pinhole.",
+            "",
+            "| coded against | " + " | ".join(label for _, label, _ in METRICS) + " |",
+            "|---|" + "---|" * len(METRICS),
+        ]
+        for other, by_metric in margins.items():
+            shown = []
+            for key, _, _ in METRICS:
+                entry = by_metric[key]
+                note = "" if entry["apart"] else " (within noise)"
+                value = entry["margin"]
+                shown.append("n/a" if math.isnan(value) else f"{value:+.1%}{note}")
+            lines.append(f"| {other} | " + " | ".join(shown) + " |")
+        lines.append("")
+    lines += [
+        "![mean ± sd per aperture, one dot per seed](study.png)",
+        "",
+        "## Runs",
+        "",
+        "| aperture | seed | "
+        + " | ".join(label for _, label, _ in METRICS)
+        + " | steps | training (min) |",
+        "|---|---|" + "---|" * (len(METRICS) + 2),
+    ]
+    for r in summary["runs"]:
+        cells = " | ".join(
+            f"{r[key]:.1f}" if unit == "%" else f"{r[key]:.3f}" for key, _, unit in METRICS
+        )
+        lines.append(
+            f"| {r['aperture']} | {r['seed']} | {cells} | {r['train_steps']} | "
+            f"{r['train_wall_s'] / 60:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def draw(summary: Mapping[str, Any], out: Path) -> None:
+    """Bars of the mean with ± sd whiskers per aperture and metric, one dot per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    apertures = list(summary["apertures"])
+    shown = [m for m in METRICS if m[2] == "m"]
+    fig, axes = plt.subplots(1, len(shown), figsize=(3.6 * len(shown), 3.2))
+    for ax, (key, label, unit) in zip(np.atleast_1d(axes), shown, strict=True):
+        means = [summary["apertures"][a][key]["mean"] for a in apertures]
+        sds = [summary["apertures"][a][key]["sd"] for a in apertures]
+        ax.bar(apertures, means, yerr=sds, capsize=4, color="#9ab", edgecolor="#345")
+        for index, aperture in enumerate(apertures):
+            values = [r[key] for r in summary["runs"] if r["aperture"] == aperture]
+            ax.plot([index] * len(values), values, "o", color="#234", markersize=3)
+        ax.set_title(label, fontsize=10)
+        ax.set_ylabel(f"{label} ({unit})")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def write(summary: Mapping[str, Any], folder: Path) -> None:
+    """``study.json``, ``study.md`` and ``study.png`` in ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "study.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (folder / "study.md").write_text(markdown(summary))
+    draw(summary, folder / "study.png")
