@@ -48,27 +48,39 @@ def test_summary_against_hand_computed_values() -> None:
     assert over_open == {"margin": pytest.approx(0.6), "apart": True}
     assert over_pinhole == {"margin": pytest.approx(0.2), "apart": False}
     assert summary["ordering_held_out"] == ["coded", "pinhole", "open"]
+    # Template matching: coded 0.3 m against open 0.6 m is 50 % lower.
+    readings = {"coded": {"held_out_l1_m": 0.3}, "open": {"held_out_l1_m": 0.6}}
     text = study.markdown(
         {
             "recipe": "r.toml",
             "psf_model": "geometric",
+            "sensor_roi_px": [2028, 1520],
             "count": 2,
             "test_seed": 7,
             "unseen_emitter_shift_mm": [1, 2, 3],
             "unseen_emitter_rotation_deg": [4, 5, 6],
+            "template_matching": {
+                "apertures": readings,
+                "coded_margin_over": {"open": {"held_out_l1_m": 0.5}},
+            },
             "runs": runs,
             **summary,
         }
     )
+    assert "a centred 2028x1520 px region read out" in text
+    assert "Coded against open (how much lower coded's error is): held-out l1 +50.0%." in text
     assert "| coded | 0.200 ± 0.100 | 20.0 ± 10.0 |" in text
     assert "| open | +60.0% |" in text
     assert "| pinhole | +20.0% (within noise) |" in text
 
 
-def test_one_seed_has_no_spread() -> None:
-    summary = study.summarise([fake_run("coded", 0, 0.3)])
+def test_one_seed_has_no_spread_to_compare() -> None:
+    summary = study.summarise([fake_run("coded", 0, 0.3), fake_run("open", 0, 0.6)])
     assert summary["apertures"]["coded"]["held_out_l1_m"] == {"mean": 0.3, "sd": 0.0}
-    assert summary["coded_margin_over"] == {}
+    assert summary["coded_margin_over"]["open"]["held_out_l1_m"] == {
+        "margin": pytest.approx(0.5),
+        "apart": None,
+    }
 
 
 def tiny(out: Path, **changes: Any) -> study.StudyOptions:
@@ -111,6 +123,15 @@ def test_a_tiny_study_trains_measures_resumes_and_refuses_another_recipe(
     nominal = optics.load_bank(out / "banks" / "coded")
     unseen = optics.load_bank(out / "banks" / "coded-unseen-pose")
     assert nominal.sha256 != unseen.sha256
+    matched = evaluate.evaluate_classic(
+        "tm", nominal, seed=evaluate.DEFAULT_TEST_SEED, count=2, benchtop_frames=1
+    ).metrics
+    tm = summary["template_matching"]
+    assert tm["apertures"]["coded"]["held_out_l1_m"] == pytest.approx(matched["l1_m"])
+    pinhole_l1 = tm["apertures"]["pinhole"]["held_out_l1_m"]
+    assert tm["coded_margin_over"]["pinhole"]["held_out_l1_m"] == pytest.approx(
+        (pinhole_l1 - matched["l1_m"]) / pinhole_l1
+    )
     assert json.loads((out / "study.json").read_text())["runs"] == summary["runs"]
     assert "| pinhole |" in (out / "study.md").read_text()
     assert (out / "study.png").stat().st_size > 5_000
@@ -133,10 +154,22 @@ def test_a_bank_that_is_not_the_simulated_one_is_refused(
         tiny(out, depths_m=None).bank("coded")
 
 
+def test_a_sensor_region_is_read_out_at_the_same_working_size(tmp_path: Path) -> None:
+    _, bank = tiny(tmp_path, sensor_roi_px=(2028, 1520), depths_m=[1.0]).bank("coded")
+    sensor = bank.manifest["spec"]["camera"]["sensor"]
+    assert (sensor["full_width_px"], sensor["full_height_px"]) == (2028, 1520)
+    assert bank.images.shape[1:] == (288, 384)
+    with pytest.raises(optics.ConfigError, match="5000x3040 does not fit the 4056x3040 px"):
+        tiny(tmp_path, sensor_roi_px=(5000, 3040)).bank("coded")
+
+
 def test_bad_study_arguments_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     config = str(REPO / "configs" / "smoke.toml")
     args = ["study", "apertures", "--config", config, "--out", str(tmp_path), "--quiet"]
     assert cli.main([*args, "--apertures", "coded,fisheye"]) == 2
     assert "got coded, fisheye" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        cli.main([*args, "--seeds", "0"])
+        cli.main([*args, "--seeds", "-1"])
+    with pytest.raises(SystemExit):
+        cli.main([*args, "--sensor-roi", "2028"])
+    assert "expected WIDTHxHEIGHT" in capsys.readouterr().err

@@ -283,6 +283,15 @@ def _eval_flight(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sensor_region(text: str) -> tuple[int, int]:
+    width, sep, height = text.lower().partition("x")
+    if not (sep and width.isdigit() and height.isdigit() and int(width) and int(height)):
+        raise argparse.ArgumentTypeError(
+            f"expected WIDTHxHEIGHT in pixels, e.g. 2028x1520, got {text!r}"
+        )
+    return int(width), int(height)
+
+
 def _aperture_model(text: str) -> tuple[str, Path]:
     aperture, sep, path = text.partition("=")
     if not sep or aperture not in ("coded", "open", "pinhole") or not path:
@@ -302,6 +311,7 @@ def _study_apertures(args: argparse.Namespace) -> int:
         apertures=[a.strip() for a in args.apertures.split(",") if a.strip()],
         overrides=args.set,
         psf_model=args.psf_model,
+        sensor_roi_px=args.sensor_roi,
         count=args.count,
         benchtop_frames=args.benchtop_frames,
         threads=args.threads,
@@ -704,7 +714,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="training recipe TOML (configs/aperture-study.toml)",
     )
     apertures.add_argument("--out", type=Path, required=True, help="study folder")
-    apertures.add_argument("--seeds", type=_positive_int, default=3, help="seeds per aperture (3)")
+    apertures.add_argument(
+        "--seeds",
+        type=_non_negative_int,
+        default=3,
+        help="networks trained per aperture (3; 0: template matching alone)",
+    )
     apertures.add_argument(
         "--apertures", default="coded,open,pinhole", help="which (default coded,open,pinhole)"
     )
@@ -716,6 +731,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     apertures.add_argument(
         "--benchtop-frames", type=_positive_int, default=2, help="frames per (Z_F, Z_B) pair"
+    )
+    apertures.add_argument(
+        "--sensor-roi",
+        type=_sensor_region,
+        default=None,
+        metavar="WIDTHxHEIGHT",
+        help="native sensor pixels read out, centred, binned to the same working frame "
+        "(default: the whole sensor, 4056x3040)",
     )
     apertures.add_argument("--threads", type=_positive_int, default=None, help="ORT threads")
     apertures.add_argument(

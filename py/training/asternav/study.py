@@ -11,6 +11,13 @@ pinhole banks, with several seeds each, and every run is measured the same way:
   or flips, as in Fig. 10) from a bank whose emitter sits at :data:`UNSEEN_EMITTER_SHIFT_MM`
   and :data:`UNSEEN_EMITTER_ROTATION_DEG` from the nominal pose, which training never saw.
 
+Beside the networks, the classical template matcher reads each aperture's held-out and
+benchtop frames (with the dots where the projector puts them; it needs no training, so it
+has no seeds). It is a cheap first look at a modelled effect: ``--seeds 0`` measures it
+alone. The modelled effects to compare are the PSF model (``psf_model``) and the sensor
+region read out (``sensor_roi_px``: a centred region binned to the same working frame, so
+a smaller region means finer working pixels over a narrower view).
+
 Every bank comes from :func:`asternav.optics.simulate_bank` with the same projector,
 exposure and sensor, so the apertures share one photon budget and one noise model (shot
 and read noise included): a smaller aperture simply gathers fewer photons. Seed ``k``
@@ -67,6 +74,8 @@ class StudyOptions:
     count: int = 64
     benchtop_frames: int = 2
     threads: int | None = None
+    sensor_roi_px: tuple[int, int] | None = None
+    """Native pixels read out (width, height), centred (default: the whole sensor)."""
     depths_m: Sequence[float] | None = None
     """Bank planes (default: the optics config's); fewer make quicker banks for tests."""
     progress: bool = True
@@ -82,14 +91,29 @@ class StudyOptions:
                     UNSEEN_EMITTER_SHIFT_MM, UNSEEN_EMITTER_ROTATION_DEG
                 )
                 projector = {"pose": pose}
+            sensor = None
+            if self.sensor_roi_px is not None:
+                sensor = _region_of_interest(*self.sensor_roi_px)
             bank = optics.simulate_bank(
                 aperture,
                 model=self.psf_model,
                 depths_m=None if self.depths_m is None else list(self.depths_m),
+                sensor=sensor,
                 projector=projector,
             )
             self.banks[name] = (_keep_bank(bank, self.out / "banks" / name), bank)
         return self.banks[name]
+
+
+def _region_of_interest(width: int, height: int) -> optics.Sensor:
+    """The default sensor read out over a centred ``width`` x ``height`` native region."""
+    full = optics.default_config()["camera"]["sensor"]
+    if not (0 < width <= full["full_width_px"] and 0 < height <= full["full_height_px"]):
+        raise optics.ConfigError(
+            f"--sensor-roi {width}x{height} does not fit the "
+            f"{full['full_width_px']}x{full['full_height_px']} px sensor"
+        )
+    return optics.Sensor(full_width_px=width, full_height_px=height)
 
 
 def _keep_bank(bank: optics.Bank, folder: Path) -> Path:
@@ -173,6 +197,31 @@ def _measure(options: StudyOptions, aperture: str, model: Path) -> dict[str, flo
     }
 
 
+def _template_matching(options: StudyOptions, aperture: str) -> dict[str, float]:
+    """The classical template matcher on the aperture's bank (kept in the study folder)."""
+    kept = options.out / "template-matching" / f"{aperture}.json"
+    if kept.exists():
+        result: dict[str, float] = json.loads(kept.read_text())
+        return result
+    _, bank = options.bank(aperture)
+    metrics = evaluate.evaluate_classic(
+        "tm",
+        bank,
+        seed=options.test_seed,
+        count=options.count,
+        benchtop_frames=options.benchtop_frames,
+        threads=options.threads,
+    ).metrics
+    result = {
+        "held_out_l1_m": float(metrics["l1_m"]),
+        "held_out_l1_pct": float(metrics["l1_pct"]),
+        "benchtop_l1_m": float(metrics["benchtop"]["mean_l1_m"]),
+    }
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    kept.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
 def _run_one(options: StudyOptions, aperture: str, seed: int) -> dict[str, Any]:
     run_dir = options.out / "runs" / f"{aperture}-seed{seed}"
     config = _recipe(options, aperture, seed, run_dir)
@@ -203,7 +252,8 @@ def _mean_sd(values: Sequence[float]) -> dict[str, float]:
 def summarise(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Per aperture, the mean ± sd of every metric over its seeds; and for coded against
     each other aperture, the margin of the means (:func:`asternav.bench.margin`: how much
-    lower coded's error is) and whether the two mean ± sd intervals are apart."""
+    lower coded's error is) and whether the two mean ± sd intervals are apart (``None``
+    unless both have at least two seeds)."""
     apertures: dict[str, Any] = {}
     for aperture in dict.fromkeys(r["aperture"] for r in results):
         runs = [r for r in results if r["aperture"] == aperture]
@@ -216,11 +266,14 @@ def summarise(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         coded = apertures["coded"]
         for other in (a for a in apertures if a != "coded"):
             theirs = apertures[other]
+            spread = min(len(coded["seeds"]), len(theirs["seeds"])) > 1
             margins[other] = {
                 key: {
                     "margin": bench.margin(coded[key]["mean"], theirs[key]["mean"]),
                     "apart": abs(coded[key]["mean"] - theirs[key]["mean"])
-                    > coded[key]["sd"] + theirs[key]["sd"],
+                    > coded[key]["sd"] + theirs[key]["sd"]
+                    if spread
+                    else None,
                 }
                 for key, _, _ in METRICS
             }
@@ -228,12 +281,25 @@ def summarise(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {"apertures": apertures, "coded_margin_over": margins, "ordering_held_out": ordering}
 
 
+def _template_matching_margins(readings: Mapping[str, Mapping[str, float]]) -> dict[str, Any]:
+    """How much lower the coded camera's template-matching error is than each other's."""
+    if "coded" not in readings:
+        return {}
+    coded = readings["coded"]
+    return {
+        other: {key: bench.margin(coded[key], values[key]) for key in values}
+        for other, values in readings.items()
+        if other != "coded"
+    }
+
+
 def run(options: StudyOptions) -> dict[str, Any]:
-    """Trains and measures every (aperture, seed) run not done yet; returns the summary."""
+    """Measures the template matcher and trains and measures every (aperture, seed) run not
+    done yet; returns the summary."""
     from tqdm import tqdm
 
-    if options.seeds < 1:
-        raise optics.ConfigError(f"--seeds must be at least 1, got {options.seeds}")
+    if options.seeds < 0:
+        raise optics.ConfigError(f"--seeds must be at least 0, got {options.seeds}")
     unknown = [a for a in options.apertures if a not in bench.APERTURES]
     if unknown or not options.apertures:
         raise optics.ConfigError(
@@ -241,8 +307,14 @@ def run(options: StudyOptions) -> dict[str, Any]:
             f"{', '.join(options.apertures) or 'none'}"
         )
     plan = [(a, s) for a in options.apertures for s in range(options.seeds)]
+    template_matching: dict[str, dict[str, float]] = {}
     results = []
-    with tqdm(total=len(plan), unit="run", desc="study", disable=not options.progress) as bar:
+    total = len(options.apertures) + len(plan)
+    with tqdm(total=total, unit="step", desc="study", disable=not options.progress) as bar:
+        for aperture in options.apertures:
+            bar.set_postfix_str(f"{aperture} template matching")
+            template_matching[aperture] = _template_matching(options, aperture)
+            bar.update(1)
         for aperture, seed in plan:
             bar.set_postfix_str(f"{aperture} seed {seed}")
             results.append(_run_one(options, aperture, seed))
@@ -251,10 +323,15 @@ def run(options: StudyOptions) -> dict[str, Any]:
         "recipe": str(options.config),
         "overrides": list(options.overrides),
         "psf_model": options.psf_model,
+        "sensor_roi_px": None if options.sensor_roi_px is None else list(options.sensor_roi_px),
         "test_seed": options.test_seed,
         "count": options.count,
         "unseen_emitter_shift_mm": list(UNSEEN_EMITTER_SHIFT_MM),
         "unseen_emitter_rotation_deg": list(UNSEEN_EMITTER_ROTATION_DEG),
+        "template_matching": {
+            "apertures": template_matching,
+            "coded_margin_over": _template_matching_margins(template_matching),
+        },
         "runs": results,
         **summarise(results),
     }
@@ -267,18 +344,14 @@ def _cell(stats: Mapping[str, float], unit: str) -> str:
     return f"{stats['mean']:.{digits}f} ± {stats['sd']:.{digits}f}"
 
 
-def markdown(summary: Mapping[str, Any]) -> str:
-    """The report: mean ± sd per aperture, the margins, and every run."""
+def _percent(value: float) -> str:
+    return "n/a" if math.isnan(value) else f"{value:+.1%}"
+
+
+def _network_section(summary: Mapping[str, Any]) -> list[str]:
     apertures = summary["apertures"]
-    seeds = max(len(a["seeds"]) for a in apertures.values())
-    shift = ", ".join(f"{v:g}" for v in summary["unseen_emitter_shift_mm"])
-    rotation = ", ".join(f"{v:g}" for v in summary["unseen_emitter_rotation_deg"])
     lines = [
-        f"# Aperture study: {summary['recipe']}, {seeds} seeds per aperture",
-        "",
-        f"{summary['psf_model']} PSFs; {summary['count']} held-out frames of seed "
-        f"{summary['test_seed']} per measurement. Unseen emitter pose: shifted ({shift}) mm "
-        f"and rotated (roll, pitch, yaw) ({rotation})° from the nominal pose.",
+        "## AsterNet, trained per aperture",
         "",
         "| aperture | " + " | ".join(f"{label} ({unit})" for _, label, unit in METRICS) + " |",
         "|---|" + "---|" * len(METRICS),
@@ -291,9 +364,7 @@ def markdown(summary: Mapping[str, Any]) -> str:
     if margins:
         lines += [
             "How much lower the coded camera's mean error is (negative: higher); "
-            "'within noise' where the two mean ± sd intervals overlap. The paper: "
-            f"{bench.PAPER_MARGIN_OVER_OPEN:.1%} lower than open and "
-            f"{bench.PAPER_MARGIN_OVER_PINHOLE:.1%} lower than pinhole.",
+            "'within noise' where the two mean ± sd intervals overlap.",
             "",
             "| coded against | " + " | ".join(label for _, label, _ in METRICS) + " |",
             "|---|" + "---|" * len(METRICS),
@@ -302,15 +373,12 @@ def markdown(summary: Mapping[str, Any]) -> str:
             shown = []
             for key, _, _ in METRICS:
                 entry = by_metric[key]
-                note = "" if entry["apart"] else " (within noise)"
-                value = entry["margin"]
-                shown.append("n/a" if math.isnan(value) else f"{value:+.1%}{note}")
+                note = " (within noise)" if entry["apart"] is False else ""
+                shown.append(_percent(entry["margin"]) + note)
             lines.append(f"| {other} | " + " | ".join(shown) + " |")
         lines.append("")
     lines += [
-        "![mean ± sd per aperture, one dot per seed](study.png)",
-        "",
-        "## Runs",
+        "### Runs",
         "",
         "| aperture | seed | "
         + " | ".join(label for _, label, _ in METRICS)
@@ -325,28 +393,92 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"| {r['aperture']} | {r['seed']} | {cells} | {r['train_steps']} | "
             f"{r['train_wall_s'] / 60:.1f} |"
         )
+    return [*lines, ""]
+
+
+def _template_matching_section(summary: Mapping[str, Any]) -> list[str]:
+    readings = summary["template_matching"]["apertures"]
+    keys = [m for m in METRICS if m[0] in next(iter(readings.values()))]
+    lines = [
+        "## Template matching (no training)",
+        "",
+        "| aperture | " + " | ".join(f"{label} ({unit})" for _, label, unit in keys) + " |",
+        "|---|" + "---|" * len(keys),
+    ]
+    for aperture, values in readings.items():
+        cells = " | ".join(
+            f"{values[key]:.1f}" if unit == "%" else f"{values[key]:.3f}" for key, _, unit in keys
+        )
+        lines.append(f"| {aperture} | {cells} |")
+    for other, by_metric in summary["template_matching"]["coded_margin_over"].items():
+        shown = ", ".join(f"{label} {_percent(by_metric[key])}" for key, label, _ in keys)
+        lines += ["", f"Coded against {other} (how much lower coded's error is): {shown}."]
+    return [*lines, ""]
+
+
+def markdown(summary: Mapping[str, Any]) -> str:
+    """The report: the template matcher, then the networks' mean ± sd per aperture, their
+    margins and every run."""
+    seeds = max((len(a["seeds"]) for a in summary["apertures"].values()), default=0)
+    shift = ", ".join(f"{v:g}" for v in summary["unseen_emitter_shift_mm"])
+    rotation = ", ".join(f"{v:g}" for v in summary["unseen_emitter_rotation_deg"])
+    roi = summary["sensor_roi_px"]
+    region = "the whole sensor" if roi is None else f"a centred {roi[0]}x{roi[1]} px region"
+    title = f"{summary['recipe']}, {seeds} seeds per aperture" if seeds else "template matching"
+    lines = [
+        f"# Aperture study: {title}",
+        "",
+        f"{summary['psf_model']} PSFs, {region} read out; {summary['count']} held-out frames "
+        f"of seed {summary['test_seed']} per measurement. Unseen emitter pose: shifted "
+        f"({shift}) mm and rotated (roll, pitch, yaw) ({rotation})° from the nominal pose. "
+        f"The paper has the coded camera's error {bench.PAPER_MARGIN_OVER_OPEN:.1%} lower than "
+        f"the open one's and {bench.PAPER_MARGIN_OVER_PINHOLE:.1%} lower than the pinhole's.",
+        "",
+        *_template_matching_section(summary),
+    ]
+    if summary["runs"]:
+        lines += _network_section(summary)
+    lines += ["![per aperture: AsterNet mean ± sd, a dot per seed; x template matching](study.png)"]
     return "\n".join(lines) + "\n"
 
 
 def draw(summary: Mapping[str, Any], out: Path) -> None:
-    """Bars of the mean with ± sd whiskers per aperture and metric, one dot per seed."""
+    """Per metric in metres: the networks' mean with ± sd whiskers and a dot per seed, and
+    the template matcher's reading as a cross, per aperture."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    apertures = list(summary["apertures"])
+    readings = summary["template_matching"]["apertures"]
+    apertures = list(readings)
     shown = [m for m in METRICS if m[2] == "m"]
     fig, axes = plt.subplots(1, len(shown), figsize=(3.6 * len(shown), 3.2))
     for ax, (key, label, unit) in zip(np.atleast_1d(axes), shown, strict=True):
-        means = [summary["apertures"][a][key]["mean"] for a in apertures]
-        sds = [summary["apertures"][a][key]["sd"] for a in apertures]
-        ax.bar(apertures, means, yerr=sds, capsize=4, color="#9ab", edgecolor="#345")
-        for index, aperture in enumerate(apertures):
-            values = [r[key] for r in summary["runs"] if r["aperture"] == aperture]
-            ax.plot([index] * len(values), values, "o", color="#234", markersize=3)
+        if summary["runs"]:
+            stats = [summary["apertures"][a][key] for a in apertures]
+            ax.bar(
+                apertures,
+                [s["mean"] for s in stats],
+                yerr=[s["sd"] for s in stats],
+                capsize=4,
+                color="#9ab",
+                edgecolor="#345",
+                label="AsterNet, mean ± sd",
+            )
+            for index, aperture in enumerate(apertures):
+                values = [r[key] for r in summary["runs"] if r["aperture"] == aperture]
+                ax.plot([index] * len(values), values, "o", color="#234", markersize=3)
+        tm = [(i, readings[a][key]) for i, a in enumerate(apertures) if key in readings[a]]
+        if tm:
+            ax.plot(
+                *zip(*tm, strict=True), "x", color="#c33", markersize=8, label="template matching"
+            )
+        ax.set_xticks(range(len(apertures)), apertures)
+        ax.set_ylim(bottom=0)
         ax.set_title(label, fontsize=10)
         ax.set_ylabel(f"{label} ({unit})")
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
