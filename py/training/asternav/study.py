@@ -339,9 +339,23 @@ def run(options: StudyOptions) -> dict[str, Any]:
     return summary
 
 
-def _cell(stats: Mapping[str, float], unit: str) -> str:
-    digits = 1 if unit == "%" else 3
-    return f"{stats['mean']:.{digits}f} ± {stats['sd']:.{digits}f}"
+Metric = tuple[str, str, str]
+
+
+def _number(value: float, unit: str) -> str:
+    return f"{value:.1f}" if unit == "%" else f"{value:.3f}"
+
+
+def _row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _head(columns: Sequence[str]) -> list[str]:
+    return [_row(columns), "|" + "---|" * len(columns)]
+
+
+def _labels(metrics: Sequence[Metric], *, units: bool) -> list[str]:
+    return [f"{label} ({unit})" if units else label for _, label, unit in metrics]
 
 
 def _percent(value: float) -> str:
@@ -349,16 +363,17 @@ def _percent(value: float) -> str:
 
 
 def _network_section(summary: Mapping[str, Any]) -> list[str]:
-    apertures = summary["apertures"]
     lines = [
         "## AsterNet, trained per aperture",
         "",
-        "| aperture | " + " | ".join(f"{label} ({unit})" for _, label, unit in METRICS) + " |",
-        "|---|" + "---|" * len(METRICS),
+        *_head(["aperture", *_labels(METRICS, units=True)]),
     ]
-    for aperture, stats in apertures.items():
-        cells = " | ".join(_cell(stats[key], unit) for key, _, unit in METRICS)
-        lines.append(f"| {aperture} | {cells} |")
+    for aperture, stats in summary["apertures"].items():
+        cells = [
+            f"{_number(stats[key]['mean'], unit)} ± {_number(stats[key]['sd'], unit)}"
+            for key, _, unit in METRICS
+        ]
+        lines.append(_row([aperture, *cells]))
     lines += ["", f"Best first by held-out l1: {', '.join(summary['ordering_held_out'])}.", ""]
     margins = summary["coded_margin_over"]
     if margins:
@@ -366,8 +381,7 @@ def _network_section(summary: Mapping[str, Any]) -> list[str]:
             "How much lower the coded camera's mean error is (negative: higher); "
             "'within noise' where the two mean ± sd intervals overlap.",
             "",
-            "| coded against | " + " | ".join(label for _, label, _ in METRICS) + " |",
-            "|---|" + "---|" * len(METRICS),
+            *_head(["coded against", *_labels(METRICS, units=False)]),
         ]
         for other, by_metric in margins.items():
             shown = []
@@ -375,43 +389,29 @@ def _network_section(summary: Mapping[str, Any]) -> list[str]:
                 entry = by_metric[key]
                 note = " (within noise)" if entry["apart"] is False else ""
                 shown.append(_percent(entry["margin"]) + note)
-            lines.append(f"| {other} | " + " | ".join(shown) + " |")
+            lines.append(_row([other, *shown]))
         lines.append("")
-    lines += [
-        "### Runs",
-        "",
-        "| aperture | seed | "
-        + " | ".join(label for _, label, _ in METRICS)
-        + " | steps | training (min) |",
-        "|---|---|" + "---|" * (len(METRICS) + 2),
-    ]
+    columns = ["aperture", "seed", *_labels(METRICS, units=False), "steps", "training (min)"]
+    lines += ["### Runs", "", *_head(columns)]
     for r in summary["runs"]:
-        cells = " | ".join(
-            f"{r[key]:.1f}" if unit == "%" else f"{r[key]:.3f}" for key, _, unit in METRICS
-        )
-        lines.append(
-            f"| {r['aperture']} | {r['seed']} | {cells} | {r['train_steps']} | "
-            f"{r['train_wall_s'] / 60:.1f} |"
-        )
+        cells = [_number(r[key], unit) for key, _, unit in METRICS]
+        cells += [str(r["train_steps"]), f"{r['train_wall_s'] / 60:.1f}"]
+        lines.append(_row([r["aperture"], str(r["seed"]), *cells]))
     return [*lines, ""]
 
 
 def _template_matching_section(summary: Mapping[str, Any]) -> list[str]:
     readings = summary["template_matching"]["apertures"]
-    keys = [m for m in METRICS if m[0] in next(iter(readings.values()))]
+    measured = [m for m in METRICS if m[0] in next(iter(readings.values()))]
     lines = [
         "## Template matching (no training)",
         "",
-        "| aperture | " + " | ".join(f"{label} ({unit})" for _, label, unit in keys) + " |",
-        "|---|" + "---|" * len(keys),
+        *_head(["aperture", *_labels(measured, units=True)]),
     ]
     for aperture, values in readings.items():
-        cells = " | ".join(
-            f"{values[key]:.1f}" if unit == "%" else f"{values[key]:.3f}" for key, _, unit in keys
-        )
-        lines.append(f"| {aperture} | {cells} |")
+        lines.append(_row([aperture, *(_number(values[key], unit) for key, _, unit in measured)]))
     for other, by_metric in summary["template_matching"]["coded_margin_over"].items():
-        shown = ", ".join(f"{label} {_percent(by_metric[key])}" for key, label, _ in keys)
+        shown = ", ".join(f"{label} {_percent(by_metric[key])}" for key, label, _ in measured)
         lines += ["", f"Coded against {other} (how much lower coded's error is): {shown}."]
     return [*lines, ""]
 
