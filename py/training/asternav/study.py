@@ -168,26 +168,18 @@ def _train_run(config: Any, run_dir: Path) -> dict[str, Any]:
 
 
 def _measure(options: StudyOptions, aperture: str, model: Path) -> dict[str, float]:
-    _, bank = options.bank(aperture)
-    held_out = evaluate.evaluate_model(
-        model,
-        bank,
-        seed=options.test_seed,
-        count=options.count,
-        benchtop_frames=options.benchtop_frames,
-        threads=options.threads,
-    ).metrics
-    _, unseen_bank = options.bank(aperture, unseen_pose=True)
-    unseen = evaluate.evaluate_model(
-        model,
-        unseen_bank,
-        seed=options.test_seed,
-        count=options.count,
+    def on(bank: optics.Bank, **how: Any) -> dict[str, Any]:
+        return evaluate.evaluate_model(
+            model, bank, seed=options.test_seed, count=options.count, threads=options.threads, **how
+        ).metrics
+
+    held_out = on(options.bank(aperture)[1], benchtop_frames=options.benchtop_frames)
+    unseen = on(
+        options.bank(aperture, unseen_pose=True)[1],
         synth_overrides=bench.PHYSICAL,
         allow_other_bank=True,
-        benchtop_frames=options.benchtop_frames,
-        threads=options.threads,
-    ).metrics
+        benchtop_frames=0,
+    )
     return {
         "held_out_l1_m": float(held_out["l1_m"]),
         "held_out_l1_pct": float(held_out["l1_pct"]),
