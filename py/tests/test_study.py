@@ -145,6 +145,16 @@ def test_a_tiny_study_trains_measures_resumes_and_refuses_another_recipe(
         study.run(tiny(out, overrides=["optim.lr=0.01"]))
 
 
+def test_no_seeds_measures_template_matching_alone(tmp_path: Path) -> None:
+    summary = study.run(tiny(tmp_path / "study", seeds=0))
+    assert summary["runs"] == []
+    assert set(summary["template_matching"]["apertures"]) == {"coded", "pinhole"}
+    assert not (tmp_path / "study" / "runs").exists()
+    text = (tmp_path / "study" / "study.md").read_text()
+    assert "# Aperture study: template matching" in text
+    assert "## AsterNet" not in text
+
+
 def test_a_bank_that_is_not_the_simulated_one_is_refused(
     tmp_path: Path, small_bank: optics.Bank
 ) -> None:
