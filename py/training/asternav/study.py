@@ -137,18 +137,18 @@ def _recipe(options: StudyOptions, aperture: str, seed: int, run_dir: Path) -> A
     from asternav import train
 
     bank_dir, _ = options.bank(aperture)
-    overrides = [*options.overrides, f"data.bank={bank_dir}", f"run.seed={seed}"]
-    overrides.append(f"data.seed={seed}")
+    overrides = [
+        *options.overrides,
+        f"data.bank={bank_dir}",
+        f"run.seed={seed}",
+        f"data.seed={seed}",
+    ]
     if not options.progress:
         overrides.append("run.progress=false")
     config = train.load_config(options.config, overrides)
     saved = run_dir / "config.toml"
     if saved.exists():
-        differences = [
-            key
-            for key in train.config_differences(train.load_config(saved), config)
-            if key not in train.RESUMABLE_CHANGES
-        ]
+        differences = train.recipe_differences(train.load_config(saved), config)
         if differences:
             raise optics.ConfigError(
                 f"{run_dir} was trained with another recipe ({', '.join(differences)} "

@@ -280,6 +280,11 @@ def config_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
     return sorted(k for k in fa.keys() | fb.keys() if fa.get(k) != fb.get(k))
 
 
+def recipe_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
+    """The keys that differ between two configs and that a resumed run may not change."""
+    return [k for k in config_differences(a, b) if k not in RESUMABLE_CHANGES]
+
+
 # ---------------------------------------------------------------------------------------
 # Devices and ranks
 
@@ -707,11 +712,7 @@ def train(
     checkpoint_path = run_dir / "ckpt.pt"
     if resume:
         checkpoint = load_checkpoint(checkpoint_path)
-        changed = [
-            k
-            for k in config_differences(checkpoint["train_config"], config)
-            if k not in RESUMABLE_CHANGES
-        ]
+        changed = recipe_differences(checkpoint["train_config"], config)
         if changed:
             raise ConfigError(
                 f"cannot resume {run_dir} with a different config: {', '.join(changed)} "
