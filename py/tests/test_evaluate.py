@@ -182,20 +182,31 @@ def test_report_writes_markdown_and_plots(tmp_path: Path, small_bank: optics.Ban
 
 
 # ---------------------------------------------------------------------------------------
-# A hand-made ONNX model: depth = 1.5 + 0 * image, log_variance = ln(0.2^2) + 0 * image.
+# A hand-made ONNX model: depth = 1.5 + g * image, log_variance = ln(0.2^2) + 0 * image,
+# with g = image_gain (0 by default: a constant prediction).
 
 
-def fake_model(path: Path, *, height: int, width: int, bank: optics.Bank, batch: Any) -> Path:
+def fake_model(
+    path: Path,
+    *,
+    height: int,
+    width: int,
+    bank: optics.Bank,
+    batch: Any,
+    image_gain: float = 0.0,
+) -> Path:
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper
 
     shape = [batch, 1, height, width]
     zero = helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])
+    gain = helper.make_tensor("gain", TensorProto.FLOAT, [], [image_gain])
     depth_c = helper.make_tensor("depth_c", TensorProto.FLOAT, [], [1.5])
     logvar_c = helper.make_tensor("logvar_c", TensorProto.FLOAT, [], [2 * math.log(0.2)])
     nodes = [
         helper.make_node("Mul", ["image", "zero"], ["nothing"]),
-        helper.make_node("Add", ["nothing", "depth_c"], ["depth"]),
+        helper.make_node("Mul", ["image", "gain"], ["scaled"]),
+        helper.make_node("Add", ["scaled", "depth_c"], ["depth"]),
         helper.make_node("Add", ["nothing", "logvar_c"], ["log_variance"]),
     ]
     graph = helper.make_graph(
@@ -206,7 +217,7 @@ def fake_model(path: Path, *, height: int, width: int, bank: optics.Bank, batch:
             helper.make_tensor_value_info("depth", TensorProto.FLOAT, shape),
             helper.make_tensor_value_info("log_variance", TensorProto.FLOAT, shape),
         ],
-        initializer=[zero, depth_c, logvar_c],
+        initializer=[zero, gain, depth_c, logvar_c],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8

@@ -322,6 +322,27 @@ def _study_apertures(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_breakdown(args: argparse.Namespace) -> int:
+    from asternav import breakdown
+
+    if not args.model.is_file():
+        raise optics.ConfigError(f"--model {args.model}: no such file")
+    names = None if args.conditions is None else [n.strip() for n in args.conditions.split(",")]
+    result = breakdown.breakdown(
+        args.model,
+        optics.load_bank(args.bank),
+        names=names,
+        seed=args.seed,
+        count=args.count,
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    breakdown.write_report(result, args.report)
+    print(breakdown.markdown(result), end="")
+    print(f"wrote {args.report}/breakdown.{{md,json,png}}")
+    return 0
+
+
 def _eval_bench(args: argparse.Namespace) -> int:
     from asternav import bench
 
@@ -587,7 +608,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluator.add_argument("--quiet", action="store_true", help="no progress bar")
     evaluator.set_defaults(run=_eval)
-    evaluations = evaluator.add_subparsers(dest="evaluation", metavar="{flight,bench,soak}")
+    evaluations = evaluator.add_subparsers(
+        dest="evaluation", metavar="{flight,bench,soak,breakdown}"
+    )
     flights = evaluations.add_parser(
         "flight",
         help="closed-loop flights in the simulator: Table I (needs `make sim`)",
@@ -694,6 +717,29 @@ def build_parser() -> argparse.ArgumentParser:
     soak.add_argument("--binary", type=Path, default=None, help="the asternav-sim binary")
     soak.add_argument("--quiet", action="store_true", help="no progress bar")
     soak.set_defaults(run=_eval_soak)
+    breakdown = evaluations.add_parser(
+        "breakdown",
+        help="a model's held-out error with one property of the frames changed at a time",
+        description="Evaluates one model on the same held-out seed under each condition "
+        "(reflectivity bands, noise, brightness gains, the paper's generator), each one set of "
+        "SynthConfig overrides on its training generator config, and writes breakdown.md, "
+        "breakdown.json and breakdown.png.",
+    )
+    breakdown.add_argument("--model", type=Path, required=True, help="M.onnx")
+    breakdown.add_argument("--bank", type=Path, required=True, help="the model's PSF bank folder")
+    breakdown.add_argument(
+        "--conditions", default=None, help="comma-separated condition names (default: all)"
+    )
+    breakdown.add_argument(
+        "--seed", type=_non_negative_int, default=None, help="held-out seed (the model's test seed)"
+    )
+    breakdown.add_argument(
+        "--count", type=_positive_int, default=128, help="frames per condition (128)"
+    )
+    breakdown.add_argument("--threads", type=_positive_int, default=None, help="ORT threads")
+    breakdown.add_argument("--report", type=Path, required=True, help="report folder to write")
+    breakdown.add_argument("--quiet", action="store_true", help="no progress bar")
+    breakdown.set_defaults(run=_eval_breakdown)
 
     studies = commands.add_parser(
         "study", help="experiments that train several models (needs the train extra)"
