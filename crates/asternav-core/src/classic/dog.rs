@@ -16,6 +16,8 @@
 //! of them scale numerator and denominator alike. ε (the *dark level*) keeps regions with
 //! no return, where only noise is left, from scoring high: a region returning less than
 //! [`DogParams::dark_fraction`] of what the calibration wall returns leans to background.
+//! It sits below the darkest surface the detector must still see (matte black, albedo
+//! 0.04), and far above the sensor's noise, which the box mean averages down further.
 //!
 //! # Scales and threshold
 //! σ_l is the Gaussian whose full width at half maximum is s(Z_F): σ_l = s / (2√(2 ln 2));
@@ -53,7 +55,12 @@ pub struct DogParams {
     /// Side of the local-mean window, in dot pitches of the projector as the camera sees
     /// it: two pitches hold about four dots.
     pub window_dot_pitches: f64,
-    /// The dark level ε as a fraction of the mean intensity of the calibration wall.
+    /// The dark level ε as a fraction of the mean intensity of the calibration wall. A
+    /// surface of albedo a keeps a / (a + ε) of its score: the default 0.02 keeps two thirds
+    /// for matte black (0.04) at the calibration depth. At 0.25, such a surface scored as
+    /// far and the DoG path flew into the black boxes of the Dark Objects scene
+    /// (docs/flight.md). The paper camera's binned read noise (3.5e-5 in linear units) is
+    /// a seventh of ε at Z_F = 1.25 m (0.02 × 0.0083).
     pub dark_fraction: f64,
 }
 
@@ -62,7 +69,7 @@ impl Default for DogParams {
         Self {
             scale_ratio: 1.6,
             window_dot_pitches: 2.0,
-            dark_fraction: 0.25,
+            dark_fraction: 0.02,
         }
     }
 }

@@ -133,11 +133,25 @@ fn dog_segments_a_near_wall_from_a_far_one_through_albedo_and_noise() {
 }
 
 #[test]
-fn dog_calls_a_dark_region_background() {
-    // No return at all, only read noise: nothing near.
-    let image = two_walls(0, 4, 0.0, 0.002, 3);
+fn dog_sees_a_matte_black_wall_and_calls_no_return_background() {
+    // Matte black (albedo 0.04) at 0.75 m on the left, no return at all on the right, in one
+    // exposure of the paper camera's shot and read noise.
+    let images = &bank().images;
+    let (_, h, w) = images.dim();
+    let mut pixels: Vec<f32> = (0..h * w)
+        .map(|i| {
+            let (y, x) = (i / w, i % w);
+            if x < w / 2 { 0.04 * images[(0, y, x)] } else { 0.0 }
+        })
+        .collect();
+    view()
+        .camera()
+        .sensor
+        .expose(&mut pixels, &mut ChaCha8Rng::seed_from_u64(3));
+    let image = Array2::from_shape_vec((h, w), pixels).expect("frame shape");
     let out = segment(&image, 1.0, &SegmentParams::default());
-    assert!(share(&out.foreground, 0..384) < 0.05);
+    assert!(share(&out.foreground, 0..150) > 0.95, "the black wall");
+    assert!(share(&out.foreground, 234..384) < 0.05, "no return");
 }
 
 #[test]
