@@ -141,7 +141,11 @@ fn dog_sees_a_matte_black_wall_and_calls_no_return_background() {
     let mut pixels: Vec<f32> = (0..h * w)
         .map(|i| {
             let (y, x) = (i / w, i % w);
-            if x < w / 2 { 0.04 * images[(0, y, x)] } else { 0.0 }
+            if x < w / 2 {
+                0.04 * images[(0, y, x)]
+            } else {
+                0.0
+            }
         })
         .collect();
     view()
