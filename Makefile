@@ -100,6 +100,8 @@ model: install ## train, export and evaluate the lite model from scratch (about 
 	cp $(MODEL_RUN)/config.toml $(basename $(MODEL)).config.toml
 	$(BIN)/asternav eval --model $(MODEL) --bank $(OUT)/banks/coded --count 512 \
 		--json $(basename $(MODEL)).eval.json --report $(basename $(MODEL)).report
+	$(BIN)/asternav eval breakdown --model $(MODEL) --bank $(OUT)/banks/coded \
+		--report $(basename $(MODEL)).report --quiet
 
 figures: install ## the paper's benchtop Figs. 6, 7, 8 and 10 (asternav eval bench, about 5 min); out/figures
 	$(BIN)/asternav eval bench --json $(OUT)/figures/figures.json --report $(OUT)/figures
