@@ -55,6 +55,7 @@ def test_summary_against_hand_computed_values() -> None:
             "recipe": "r.toml",
             "psf_model": "geometric",
             "sensor_roi_px": [2028, 1520],
+            "focus_distance_m": 1.25,
             "count": 2,
             "test_seed": 7,
             "unseen_emitter_shift_mm": [1, 2, 3],
@@ -67,7 +68,7 @@ def test_summary_against_hand_computed_values() -> None:
             **summary,
         }
     )
-    assert "a centred 2028x1520 px region read out" in text
+    assert "a centred 2028x1520 px region read out, focused at 1.25 m" in text
     assert "Coded against open (how much lower coded's error is): held-out l1 +50.0%." in text
     assert "| coded | 0.200 ± 0.100 | 20.0 ± 10.0 |" in text
     assert "| open | +60.0% |" in text
@@ -171,6 +172,16 @@ def test_a_sensor_region_is_read_out_at_the_same_working_size(tmp_path: Path) ->
     assert bank.images.shape[1:] == (288, 384)
     with pytest.raises(optics.ConfigError, match="5000x3040 does not fit the 4056x3040 px"):
         tiny(tmp_path, sensor_roi_px=(5000, 3040)).bank("coded")
+
+
+def test_the_focus_distance_reaches_the_banks_and_the_report(tmp_path: Path) -> None:
+    options = tiny(tmp_path, focus_distance_m=1.25, depths_m=[1.0])
+    _, bank = options.bank("coded")
+    assert bank.manifest["spec"]["camera"]["lens"]["focus_distance_m"] == 1.25
+    _, nominal = tiny(tmp_path / "nominal", depths_m=[1.0]).bank("coded")
+    # 1.0 m is 0.2 dioptre from a 1.25 m focus and 1.0 dioptre from 0.5 m: blur circles a
+    # fifth as wide hold each dot's light on about a twenty-fifth of the pixels.
+    assert bank.images.max() > 4 * nominal.images.max()
 
 
 def test_bad_study_arguments_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -312,6 +312,7 @@ def _study_apertures(args: argparse.Namespace) -> int:
         overrides=args.set,
         psf_model=args.psf_model,
         sensor_roi_px=args.sensor_roi,
+        focus_distance_m=args.focus_distance,
         count=args.count,
         benchtop_frames=args.benchtop_frames,
         threads=args.threads,
@@ -785,6 +786,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="WIDTHxHEIGHT",
         help="native sensor pixels read out, centred, binned to the same working frame "
         "(default: the whole sensor, 4056x3040)",
+    )
+    apertures.add_argument(
+        "--focus-distance",
+        type=_positive_float,
+        default=None,
+        metavar="M",
+        help="focus the lens at M metres (default 0.5, the bank's nearest plane); inside the "
+        "bank's 0.5-2.5 m it puts depths on both sides of focus",
     )
     apertures.add_argument("--threads", type=_positive_int, default=None, help="ORT threads")
     apertures.add_argument(

@@ -14,9 +14,10 @@ pinhole banks, with several seeds each, and every run is measured the same way:
 Beside the networks, the classical template matcher reads each aperture's held-out and
 benchtop frames (with the dots where the projector puts them; it needs no training, so it
 has no seeds). It is a cheap first look at a modelled effect: ``--seeds 0`` measures it
-alone. The modelled effects to compare are the PSF model (``psf_model``) and the sensor
+alone. The modelled effects to compare are the PSF model (``psf_model``), the sensor
 region read out (``sensor_roi_px``: a centred region binned to the same working frame, so
-a smaller region means finer working pixels over a narrower view).
+a smaller region means finer working pixels over a narrower view) and the focus distance
+(``focus_distance_m``: inside the bank's depths, it puts depths on both sides of focus).
 
 Every bank comes from :func:`asternav.optics.simulate_bank` with the same projector,
 exposure and sensor, so the apertures share one photon budget and one noise model (shot
@@ -76,6 +77,8 @@ class StudyOptions:
     threads: int | None = None
     sensor_roi_px: tuple[int, int] | None = None
     """Native pixels read out (width, height), centred (default: the whole sensor)."""
+    focus_distance_m: float | None = None
+    """Where the lens is focused (default: the optics config's, 0.5 m)."""
     depths_m: Sequence[float] | None = None
     """Bank planes (default: the optics config's); fewer make quicker banks for tests."""
     progress: bool = True
@@ -94,10 +97,14 @@ class StudyOptions:
             sensor = None
             if self.sensor_roi_px is not None:
                 sensor = _region_of_interest(*self.sensor_roi_px)
+            lens = None
+            if self.focus_distance_m is not None:
+                lens = optics.Lens(focus_distance_m=self.focus_distance_m)
             bank = optics.simulate_bank(
                 aperture,
                 model=self.psf_model,
                 depths_m=None if self.depths_m is None else list(self.depths_m),
+                lens=lens,
                 sensor=sensor,
                 projector=projector,
             )
@@ -316,6 +323,8 @@ def run(options: StudyOptions) -> dict[str, Any]:
         "overrides": list(options.overrides),
         "psf_model": options.psf_model,
         "sensor_roi_px": None if options.sensor_roi_px is None else list(options.sensor_roi_px),
+        "focus_distance_m": options.focus_distance_m
+        or optics.default_config()["camera"]["lens"]["focus_distance_m"],
         "test_seed": options.test_seed,
         "count": options.count,
         "unseen_emitter_shift_mm": list(UNSEEN_EMITTER_SHIFT_MM),
@@ -420,7 +429,8 @@ def markdown(summary: Mapping[str, Any]) -> str:
     lines = [
         f"# Aperture study: {title}",
         "",
-        f"{summary['psf_model']} PSFs, {region} read out; {summary['count']} held-out frames "
+        f"{summary['psf_model']} PSFs, {region} read out, focused at "
+        f"{summary['focus_distance_m']:g} m; {summary['count']} held-out frames "
         f"of seed {summary['test_seed']} per measurement. Unseen emitter pose: shifted "
         f"({shift}) mm and rotated (roll, pitch, yaw) ({rotation})° from the nominal pose. "
         f"The paper has the coded camera's error {bench.PAPER_MARGIN_OVER_OPEN:.1%} lower than "
