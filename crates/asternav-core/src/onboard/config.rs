@@ -224,6 +224,10 @@ pub struct PerceptionConfig {
     pub tensorrt_engine_cache: Option<PathBuf>,
     /// Refuse a model trained on a different bank than `[optics] bank` (by content hash).
     pub require_bank_match: bool,
+    /// DoG: the dark level ε as a share of the calibration wall's mean return (0.001–1).
+    /// Raise it for a camera noisier than the bank's sensor model, whose noise would
+    /// otherwise read as near ([`crate::classic::DogParams::dark_fraction`]).
+    pub dog_dark_fraction: f64,
 }
 
 impl Default for PerceptionConfig {
@@ -238,6 +242,7 @@ impl Default for PerceptionConfig {
             tensorrt_fp16: true,
             tensorrt_engine_cache: None,
             require_bank_match: true,
+            dog_dark_fraction: crate::classic::DogParams::default().dark_fraction,
         }
     }
 }
@@ -485,6 +490,13 @@ impl OnboardConfig {
                 )
             })?;
         }
+        check_range(
+            "perception.dog_dark_fraction",
+            self.perception.dog_dark_fraction,
+            0.001,
+            1.0,
+            "of the calibration wall's mean return",
+        )?;
         let control = &self.control;
         check_range("control.rate_hz", control.rate_hz, 10.0, 100.0, "Hz")?;
         check_range(
@@ -730,6 +742,10 @@ mod tests {
                 "telemetry.connect",
             ),
             ("[camera]\nv4l2_fourcc = \"Y10\"", "camera.v4l2_fourcc"),
+            (
+                "[perception]\ndog_dark_fraction = 0.0",
+                "perception.dog_dark_fraction",
+            ),
         ];
         for (text, key) in cases {
             let err = OnboardConfig::parse(text)

@@ -17,7 +17,9 @@ use ort::value::Tensor;
 
 use super::config::{Backend, PerceptionConfig, Provider};
 use crate::bank::PsfBank;
-use crate::classic::{BankView, Method, SegmentOutput, SegmentParams, Segmenter, Workspace};
+use crate::classic::{
+    BankView, DogParams, Method, SegmentOutput, SegmentParams, Segmenter, Workspace,
+};
 use crate::depth::DepthMap;
 
 /// Why perception could not start or run.
@@ -518,12 +520,22 @@ pub struct DogSegmentation {
 }
 
 impl DogSegmentation {
-    /// Prepares the DoG detector on `bank` for threshold depth `z_threshold_m`.
-    pub fn new(bank: &PsfBank, z_threshold_m: f64) -> Result<Self, InferenceError> {
+    /// Prepares the DoG detector on `bank` for threshold depth `z_threshold_m`, with the
+    /// dark level at `dark_fraction` of the calibration wall's mean return.
+    pub fn new(
+        bank: &PsfBank,
+        z_threshold_m: f64,
+        dark_fraction: f64,
+    ) -> Result<Self, InferenceError> {
         let view = BankView::of(bank)?;
+        let defaults = SegmentParams::default();
         let params = SegmentParams {
             method: Method::Dog,
-            ..SegmentParams::default()
+            dog: DogParams {
+                dark_fraction,
+                ..defaults.dog
+            },
+            ..defaults
         };
         let segmenter = Segmenter::new(&view, z_threshold_m, &params)?;
         let output = segmenter.new_output();
@@ -580,7 +592,11 @@ impl DepthBackend {
             Backend::Asternet => {
                 Self::Asternet(Box::new(OnnxDepth::open(config, &CameraFacts::of(bank))?))
             }
-            Backend::Dog => Self::Dog(Box::new(DogSegmentation::new(bank, z_threshold_m)?)),
+            Backend::Dog => Self::Dog(Box::new(DogSegmentation::new(
+                bank,
+                z_threshold_m,
+                config.dog_dark_fraction,
+            )?)),
         })
     }
 
