@@ -608,3 +608,39 @@ impl DepthBackend {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use ndarray::Axis;
+
+    use super::*;
+    use crate::bank::BankSpec;
+
+    #[test]
+    fn the_configured_dog_dark_level_decides_a_matte_black_wall() {
+        let spec = BankSpec {
+            depths_m: vec![0.75, 1.0, 1.25, 1.5, 2.5],
+            ..BankSpec::default()
+        };
+        let bank = PsfBank::simulate(&spec).expect("default optics simulate");
+        // Matte black (albedo 0.04) at 0.75 m over the whole frame.
+        let frame = bank.images.index_axis(Axis(0), 0).mapv(|v| 0.04 * v);
+        let foreground_share = |dog_dark_fraction| {
+            let config = PerceptionConfig {
+                backend: Backend::Dog,
+                dog_dark_fraction,
+                ..PerceptionConfig::default()
+            };
+            let Ok(DepthBackend::Dog(mut dog)) = DepthBackend::open(&config, &bank, 1.25) else {
+                panic!("the DoG backend opens without a model");
+            };
+            dog.segment(&frame.view()).expect("segment");
+            let mask = dog.foreground();
+            mask.iter().filter(|&&near| near).count() as f64 / mask.len() as f64
+        };
+        // The default keeps two thirds of its score; a dark level of half the wall's return
+        // keeps under a tenth, and the wall reads as far.
+        assert!(foreground_share(0.02) > 0.95);
+        assert!(foreground_share(0.5) < 0.05);
+    }
+}
