@@ -70,11 +70,7 @@ pub struct SynthConfig {
     /// the dark (1 mlux to 0.1 lux) is far dimmer still.
     pub w_ref: [f64; 2],
     /// Standard deviation of the added Gaussian noise, linear units, `[min, max]`, in
-    /// [0, 0.5]. With `sensor_noise` on it stands only for noise the sensor model lacks
-    /// (row noise, a higher analog gain), so the default stays near the physical floor:
-    /// at most 0.001, about 30× the paper camera's binned read noise (3.5e-5) and 8× the
-    /// shot noise of a white wall's dot peak at 2.5 m (1.3e-4). The paper's Eq. 3 has no
-    /// sensor model, and [`Self::paper`] keeps a wider range for it.
+    /// [0, 0.5].
     pub gaussian_sigma: [f64; 2],
     /// Apply the bank camera's shot and read noise and 12-bit quantisation
     /// ([`crate::optics::Sensor::expose`]) before the Gaussian noise.
@@ -129,7 +125,7 @@ impl Default for SynthConfig {
             alpha: [0.05, 1.0],
             alpha_log_uniform: true,
             w_ref: [0.0, 0.02],
-            gaussian_sigma: [0.0, 0.001],
+            gaussian_sigma: [0.0005, 0.005],
             sensor_noise: true,
             laser_gain: [0.5, 2.0],
             exposure_gain: [0.5, 2.0],
@@ -152,7 +148,6 @@ impl SynthConfig {
         Self {
             alpha: [0.3, 1.0],
             alpha_log_uniform: false,
-            gaussian_sigma: [0.0005, 0.005],
             sensor_noise: false,
             laser_gain: [1.0, 1.0],
             exposure_gain: [1.0, 1.0],
