@@ -174,7 +174,7 @@ def test_a_sensor_region_is_read_out_at_the_same_working_size(tmp_path: Path) ->
         tiny(tmp_path, sensor_roi_px=(5000, 3040)).bank("coded")
 
 
-def test_the_focus_distance_reaches_the_banks_and_the_report(tmp_path: Path) -> None:
+def test_the_focus_distance_reaches_the_banks(tmp_path: Path) -> None:
     options = tiny(tmp_path, focus_distance_m=1.25, depths_m=[1.0])
     _, bank = options.bank("coded")
     assert bank.manifest["spec"]["camera"]["lens"]["focus_distance_m"] == 1.25

@@ -7,8 +7,8 @@ overrides on top:
 
 - **reflectivity bands**: alpha drawn from one octave-ish band instead of the whole range, so
   the error of dark and bright surfaces shows separately;
-- **noise**: no added Gaussian noise, the wider Gaussian range of the paper's preset, or
-  no sensor (shot and read) noise;
+- **noise**: no added Gaussian noise, the paper preset's Gaussian range, or no sensor
+  (shot and read) noise;
 - **brightness gains**: laser and exposure gains fixed at 1;
 - **the paper's generator**: the whole config replaced by ``SynthConfig::paper``.
 
@@ -39,6 +39,7 @@ class Condition:
 def conditions() -> list[Condition]:
     """Every condition, in report order: the model's own frames first."""
     bands = [(0.05, 0.1), (0.1, 0.2), (0.2, 0.4), (0.4, 1.0)]
+    paper = data.synth_config("paper")
     return [
         Condition("as-trained", "the model's training generator config", {}),
         *(
@@ -57,7 +58,7 @@ def conditions() -> list[Condition]:
         Condition(
             "paper-gaussian",
             "the paper preset's Gaussian sigma range on top of the sensor noise",
-            {"gaussian_sigma": data.synth_config("paper")["gaussian_sigma"]},
+            {"gaussian_sigma": paper["gaussian_sigma"]},
         ),
         Condition(
             "no-sensor-noise",
@@ -72,7 +73,7 @@ def conditions() -> list[Condition]:
         Condition(
             "paper-preset",
             "the paper's generator (--preset paper) in full",
-            data.synth_config("paper"),
+            paper,
         ),
     ]
 
@@ -88,7 +89,8 @@ def select(names: Sequence[str] | None) -> list[Condition]:
         raise optics.ConfigError(
             f"unknown breakdown condition(s) {unknown}; choose from {', '.join(sorted(known))}"
         )
-    return [c for c in every if c.name in set(names)]
+    wanted = set(names)
+    return [c for c in every if c.name in wanted]
 
 
 def breakdown(

@@ -17,7 +17,7 @@
 //! no return, where only noise is left, from scoring high: a region returning less than
 //! [`DogParams::dark_fraction`] of what the calibration wall returns leans to background.
 //! It sits below the darkest surface the detector must still see (matte black, albedo
-//! 0.04), and far above the sensor's noise, which the box mean averages down further.
+//! 0.04), and above the sensor's noise, which the box mean averages down further.
 //!
 //! # Scales and threshold
 //! σ_l is the Gaussian whose full width at half maximum is s(Z_F): σ_l = s / (2√(2 ln 2));
@@ -60,7 +60,7 @@ pub struct DogParams {
     /// for matte black (0.04) at the calibration depth. At 0.25, such a surface scored as
     /// far and the DoG path flew into the black boxes of the Dark Objects scene
     /// (docs/flight.md). The paper camera's binned read noise (3.5e-5 in linear units) is
-    /// a seventh of ε at Z_F = 1.25 m (0.02 × 0.0083).
+    /// a fifth of ε at Z_F = 1.25 m (0.02 × 0.0083 = 1.7e-4).
     pub dark_fraction: f64,
 }
 
