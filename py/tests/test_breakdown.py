@@ -78,6 +78,7 @@ def test_markdown_changes_are_relative_to_the_model_s_own_frames() -> None:
                 "l1_m": 0.2,
                 "l1_pct": 10.0,
                 "within_1sigma": 0.7,
+                "no_return_near_fraction": 0.25,
                 "seed": 5,
             },
             {
@@ -86,14 +87,15 @@ def test_markdown_changes_are_relative_to_the_model_s_own_frames() -> None:
                 "l1_m": 0.1,
                 "l1_pct": 4.0,
                 "within_1sigma": 0.8,
+                "no_return_near_fraction": float("nan"),
                 "seed": 5,
             },
         ],
     }
     text = breakdown.markdown(result)
     # 4 / 10 - 1 = -60 %.
-    assert "| no-gaussian | quiet | 0.100 | 4.00 | -60% | 80.0 % |" in text
-    assert "| as-trained | own | 0.200 | 10.00 |  | 70.0 % |" in text
+    assert "| no-gaussian | quiet | 0.100 | 4.00 | -60% | 80.0 % | - |" in text
+    assert "| as-trained | own | 0.200 | 10.00 |  | 70.0 % | 25.0 % |" in text
 
 
 def test_unknown_condition_is_named() -> None:

@@ -73,7 +73,10 @@ def test_lite_export_files_metadata_and_parity(tmp_path: Path, lite_checkpoint: 
         assert float(meta["focus_distance_m"]) == pytest.approx(0.5)
         assert (float(meta["depth_min_m"]), float(meta["depth_max_m"])) == (0.75, 2.5)
         assert meta["bank_sha256"] == train.load_checkpoint(lite_checkpoint)["bank"]["sha256"]
-        assert set(json.loads(meta["output_semantics"])) >= {"depth", "log_variance"}
+        semantics = json.loads(meta["output_semantics"])
+        assert set(semantics) >= {"depth", "log_variance"}
+        # The fixture trains with the paper's masked loss, and the metadata says so.
+        assert "left out of the loss" in semantics["no_return"]
         assert [i.name for i in proto.graph.input] == ["image"]
         assert [o.name for o in proto.graph.output] == ["depth", "log_variance"]
         dims = [d.dim_value or d.dim_param for d in proto.graph.input[0].type.tensor_type.shape.dim]
@@ -150,3 +153,8 @@ def test_export_cli(tmp_path: Path, lite_checkpoint: Path, capsys: Any) -> None:
     assert cli.main([*args, "--height", "32", "--width", "32", "--references", "1"]) == 0
     assert "ONNX Runtime vs torch" in capsys.readouterr().out
     assert OnnxDepthModel(out).metadata["input_height"] == "32"
+
+
+def test_output_semantics_record_the_no_return_supervision() -> None:
+    assert "at least 2.5 m" in export.output_semantics(2.5)["no_return"]
+    assert "left out of the loss" in export.output_semantics(0.0)["no_return"]

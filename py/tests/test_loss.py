@@ -67,9 +67,33 @@ def test_loss_is_mean_over_valid_pixels_of_the_whole_batch() -> None:
     assert loss.item() == pytest.approx(0.1 * (0.2 - 0.05), rel=1e-5)
 
 
+def test_no_return_pixels_are_held_beyond_a_depth_one_sidedly() -> None:
+    # Pixel 1: a surface, e = -0.2 (linear: 0.1 * (0.2 - 0.05) = 0.015), s = 0.
+    # Pixel 2: no return read at 2.0 m, 0.5 m nearer than 2.5 m: 0.1 * (0.5 - 0.05) = 0.045,
+    # at s = ln 0.25 weighted 4 and charged 0.5 ln 0.25.
+    # Pixel 3: no return read at 2.7 m, beyond 2.5 m: no error, only 0.5 s = 0.5 ln 0.5.
+    depth = tensor([1.0, 2.0, 2.7]).requires_grad_()
+    log_variance = tensor([0.0, math.log(0.25), math.log(0.5)])
+    target = tensor([1.2, 0.0, 0.0])
+    valid = tensor([1, 0, 0]).bool()
+    expected = (0.015 + (0.045 * 4 + 0.5 * math.log(0.25)) + 0.5 * math.log(0.5)) / 3
+    loss = heteroscedastic_loss(
+        depth, log_variance, target, valid, delta_m=0.1, no_return_depth_m=2.5
+    )
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    loss.backward()
+    assert depth.grad is not None
+    # Linear Huber: the gradient is delta * sign(e) * exp(-s) / 3 pixels; none beyond 2.5 m.
+    assert depth.grad.flatten().tolist() == pytest.approx([-0.1 / 3, -0.4 / 3, 0.0], rel=1e-5)
+    masked = heteroscedastic_loss(depth, log_variance, target, valid, delta_m=0.1)
+    assert masked.item() == pytest.approx(0.015, rel=1e-5)
+
+
 def test_bad_arguments_are_errors() -> None:
     a = torch.zeros(1, 1, 2, 2)
     with pytest.raises(ValueError, match="shapes differ"):
         heteroscedastic_loss(a, a, a, torch.zeros(1, 1, 2, 3, dtype=torch.bool))
     with pytest.raises(ValueError, match="delta_m"):
         heteroscedastic_loss(a, a, a, a.bool(), delta_m=0.0)
+    with pytest.raises(ValueError, match="no_return_depth_m"):
+        heteroscedastic_loss(a, a, a, a.bool(), no_return_depth_m=-1.0)

@@ -87,6 +87,8 @@ def test_asternet_config_is_the_default_recipe() -> None:
         ("[trainer]\nx = 1\n", "unknown key.*trainer"),
         ("[data]\nseed = 1000003\n", "data.seed"),
         ("[data.synth]\nno_such_field = 1\n", "no_such_field"),
+        ("[optim]\nno_return_depth_m = 3.0\n", r"optim.no_return_depth_m.*\(0.4, 2.75\).*3.0"),
+        ("[optim]\nno_return_depth_m = -1.0\n", "optim.no_return_depth_m"),
         ("[optim\n", "unreadable TOML"),
     ],
 )

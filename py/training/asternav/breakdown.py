@@ -126,6 +126,7 @@ def breakdown(
                 "l1_pct": metrics["l1_pct"],
                 "within_1sigma": metrics["calibration"]["within_1sigma"],
                 "valid_fraction": metrics["valid_fraction"],
+                "no_return_near_fraction": metrics["no_return"]["near_fraction"],
                 "seed": metrics["seed"],
             }
         )
@@ -147,17 +148,24 @@ def markdown(result: Mapping[str, Any]) -> str:
         f"{result['count']} frames of seed {rows[0]['seed'] if rows else '-'} per condition; "
         "each row changes one property of the model's own held-out frames.",
         "",
-        "| condition | what changes | l1 (m) | % l1 | vs as-trained | within 1 sigma |",
-        "|---|---|---|---|---|---|",
+        "| condition | what changes | l1 (m) | % l1 | vs as-trained | within 1 sigma "
+        "| no return read near |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         change = row["l1_pct"] / base - 1.0 if base > 0 else math.nan
         change_text = "" if row["name"] == "as-trained" or math.isnan(change) else f"{change:+.0%}"
         lines.append(
             f"| {row['name']} | {row['description']} | {row['l1_m']:.3f} | {row['l1_pct']:.2f} "
-            f"| {change_text} | {100 * row['within_1sigma']:.1f} % |"
+            f"| {change_text} | {100 * row['within_1sigma']:.1f} % "
+            f"| {_percent(row['no_return_near_fraction'])} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _percent(fraction: float) -> str:
+    """A share in per cent, or a dash where there was nothing to count."""
+    return "-" if math.isnan(fraction) else f"{100 * fraction:.1f} %"
 
 
 def draw(result: Mapping[str, Any], out: str | Path) -> None:

@@ -16,6 +16,11 @@ so tests can pass a hand-made predictor); ``asternav eval`` passes an
   calibrated Gaussian predictor has RMSE = sigma in every bin and 68.3 % / 95.4 % of pixels
   within 1 / 2 sigma (``within_1sigma``, ``within_2sigma``). ``rmse_over_sigma`` is the
   overall RMSE divided by the RMS of sigma.
+- ``no_return``, over the pixels that are *not* valid (no surface in range, so no depth to
+  score): ``near_fraction``, the share the onboard planner would dodge, i.e. whose cautious
+  depth Z_pred - sigma is nearer than its default Z_F (:data:`PLANNER_FOREGROUND_DEPTH_M`);
+  and their ``mean_depth_m``. The l1 metrics cannot see a model that reads empty space as
+  near, and a drone flying it dodges nothing (docs/accuracy.md).
 
 **Benchtop layout** (paper §VI, Fig. 6). The foreground fills the left half of the frame
 at Z_F, the background the right half at Z_B, for every pair of bank planes Z_F < Z_B.
@@ -60,6 +65,9 @@ Predict = Callable[[npt.NDArray[np.float32]], tuple[Array, Array]]
 SIGMA_BIN_EDGES_M = tuple(float(x) for x in np.geomspace(1e-3, 8.0, 14))
 """Edges of the calibration bins of predicted sigma, metres (log-spaced, 1 mm to 8 m; the
 first and last bins also take what falls below or above)."""
+PLANNER_FOREGROUND_DEPTH_M = 1.25
+"""The onboard planner's default Z_F (``planner.foreground_depth_m`` in config/onboard.toml,
+with its default caution of one sigma): a cautious depth nearer than this gets dodged."""
 SIGMA = "\N{GREEK SMALL LETTER SIGMA}"
 SAMPLE_FRAMES = 4
 """Frames kept for the report's side-by-side plots."""
@@ -90,6 +98,9 @@ class Accumulator:
         self.bin_sigma = np.zeros(n_bins)
         self.bin_abs = np.zeros(n_bins)
         self.bin_sq = np.zeros(n_bins)
+        self.no_return_pixels = 0
+        self.no_return_near = 0
+        self.no_return_depth_sum = 0.0
 
     def add(self, depth: Array, log_variance: Array, target: Array, valid: Array) -> None:
         """Adds frames (all ``[N, 1, H, W]``; ``valid`` bool)."""
@@ -125,6 +136,12 @@ class Accumulator:
         self.bin_sigma += np.bincount(bins, sigma, minlength=m)
         self.bin_abs += np.bincount(bins, absolute, minlength=m)
         self.bin_sq += np.bincount(bins, error**2, minlength=m)
+        empty = ~mask
+        empty_depth = np.asarray(depth, dtype=np.float64)[empty]
+        empty_sigma = np.exp(0.5 * np.asarray(log_variance, dtype=np.float64)[empty])
+        self.no_return_pixels += int(empty_depth.size)
+        self.no_return_near += int((empty_depth - empty_sigma < PLANNER_FOREGROUND_DEPTH_M).sum())
+        self.no_return_depth_sum += float(empty_depth.sum())
 
     def result(self) -> dict[str, Any]:
         """The metrics (NaN where no valid pixel was seen)."""
@@ -185,6 +202,12 @@ class Accumulator:
                 "rms_sigma_m": rms_sigma,
                 "rmse_over_sigma": rmse / rms_sigma if n and rms_sigma > 0 else math.nan,
                 "bins": [b for b in bins if b["pixels"]],
+            },
+            "no_return": {
+                "pixels": self.no_return_pixels,
+                "near_fraction": mean(float(self.no_return_near), self.no_return_pixels),
+                "mean_depth_m": mean(self.no_return_depth_sum, self.no_return_pixels),
+                "foreground_depth_m": PLANNER_FOREGROUND_DEPTH_M,
             },
         }
 
@@ -631,6 +654,18 @@ def markdown(metrics: Mapping[str, Any]) -> str:
             f"| {_fmt(row['mean_sigma_m'])} | {_fmt(row['mean_abs_error_m'])} "
             f"| {_fmt(row['rmse_m'])} |"
         )
+    no_return = metrics.get("no_return")
+    if no_return and no_return["pixels"]:
+        lines += [
+            "",
+            "## Pixels with no return",
+            "",
+            f"{no_return['pixels']} pixels have no surface in range. "
+            f"{100 * no_return['near_fraction']:.2f} % of them read nearer than the planner's "
+            f"Z_F of {no_return['foreground_depth_m']:.2f} m after its 1{SIGMA} caution "
+            f"(Z - {SIGMA}), so it would dodge them; their mean depth is "
+            f"{_fmt(no_return['mean_depth_m'], 2)} m.",
+        ]
     bench = metrics.get("benchtop")
     if bench:
         near = sorted({r["z_f_m"] for r in bench["pairs"]})

@@ -63,9 +63,19 @@ OUTPUT_SEMANTICS = {
     "trusted over [depth_min_m, depth_max_m]",
     "log_variance": "float32 [N,1,H,W], ln(sigma^2) with sigma in metres "
     "(sigma = exp(log_variance / 2)), inside [log_variance_min, log_variance_max]",
-    "no_return": "pixels without a surface (no dots; valid = false in training) are left "
-    "out of the loss, so depth and sigma there are not trained",
 }
+
+
+def output_semantics(no_return_depth_m: float) -> dict[str, str]:
+    """What the outputs mean, including what the model was taught where nothing returns
+    light (``optim.no_return_depth_m`` of its training)."""
+    where = "pixels without a surface (no dots; valid = false in training)"
+    no_return = (
+        f"{where} are trained to read at least {no_return_depth_m} m (one-sided Eq. 5)"
+        if no_return_depth_m > 0
+        else f"{where} are left out of the loss, so depth and sigma there are not trained"
+    )
+    return {**OUTPUT_SEMANTICS, "no_return": no_return}
 
 
 class ExportError(AsterNavError):
@@ -213,7 +223,7 @@ def export(
         "bank_sha256": str(bank_info["sha256"]),
         "bank_depths_m": json.dumps(bank_info["depths_m"]),
         "outputs": "depth,log_variance",
-        "output_semantics": json.dumps(OUTPUT_SEMANTICS),
+        "output_semantics": json.dumps(output_semantics(config.optim.no_return_depth_m)),
         "model_name": config.model.name,
         "model_config": json.dumps(configfile.to_dict(config.model)),
         "synth_config": json.dumps(checkpoint["synth_config"]),

@@ -3,7 +3,11 @@
     L = Huber_delta(Z_pred, Z_gt) * exp(-s) + s / 2,    s = log Upsilon^2 (the log-variance)
 
 per pixel, averaged over the valid pixels of the whole batch (pixels with a real surface;
-``valid`` false marks "no return", where there is no depth to learn). The form follows
+``valid`` false marks "no return", where there is no depth to learn). Masking them, as the
+paper does, leaves the network free to read empty space as near, and a planner then dodges
+it. With ``no_return_depth_m`` set, a no-return pixel is supervised one-sidedly instead: a
+prediction nearer than that depth counts as an error of ``depth - no_return_depth_m``, one
+at or beyond it as none, in the same Eq. 5 form (so its variance is learned too). The form follows
 Kendall and Gal's aleatoric loss, as Ajna uses it: a pixel may buy a smaller weight on its
 error by declaring a larger variance, at the price of ``s / 2``. For errors inside the
 Huber threshold (``0.5 e^2``) the optimum is ``exp(s) = e^2``, so ``exp(s / 2)`` reads as a
@@ -33,8 +37,12 @@ def heteroscedastic_loss(
     valid: torch.Tensor,
     *,
     delta_m: float = DEFAULT_HUBER_DELTA_M,
+    no_return_depth_m: float = 0.0,
 ) -> torch.Tensor:
     """Eq. 5 averaged over the valid pixels; all tensors ``[N, 1, H, W]``.
+
+    ``no_return_depth_m`` > 0 also averages in the no-return pixels, penalised only where
+    the prediction is nearer than it (see the module doc); 0 masks them out.
 
     Computed in float32 whatever the autocast dtype, since ``exp(-s)`` of a half-precision
     ``s`` loses the small errors that matter most. With no valid pixel at all the loss is
@@ -49,9 +57,15 @@ def heteroscedastic_loss(
         )
     if delta_m <= 0:
         raise ValueError(f"heteroscedastic_loss: delta_m must be > 0, got {delta_m}")
+    if not no_return_depth_m >= 0:
+        raise ValueError(
+            f"heteroscedastic_loss: no_return_depth_m must be >= 0, got {no_return_depth_m}"
+        )
     depth, log_variance, target = depth.float(), log_variance.float(), target.float()
-    mask = valid.to(torch.bool)
-    huber = F.huber_loss(depth, target, reduction="none", delta=delta_m)
+    surface = valid.to(torch.bool)
+    error = torch.where(surface, depth - target, torch.clamp(depth - no_return_depth_m, max=0.0))
+    mask = torch.ones_like(surface) if no_return_depth_m > 0 else surface
+    huber = F.huber_loss(error, torch.zeros_like(error), reduction="none", delta=delta_m)
     per_pixel = huber * torch.exp(-log_variance) + 0.5 * log_variance
     # where() rather than multiplying by the mask: far pixels may hold inf or NaN-producing
     # values (a huge log-variance), and 0 * inf would poison the sum.

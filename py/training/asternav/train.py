@@ -135,6 +135,9 @@ class OptimConfig:
     """Adam's L2 weight decay."""
     huber_delta_m: float = DEFAULT_HUBER_DELTA_M
     """Huber threshold delta of Eq. 5, metres."""
+    no_return_depth_m: float = 0.0
+    """Supervise "no return" pixels (no surface in range) to read at least this far, metres;
+    0 masks them out of the loss, as the paper's Eq. 5 does (see :mod:`asternav.loss`)."""
     grad_clip_norm: float = 0.0
     """Clip the gradient's global norm to this value (0 = no clipping)."""
 
@@ -241,6 +244,13 @@ def validate(config: TrainConfig) -> None:
         (config.optim.weight_decay >= 0, "optim.weight_decay must be >= 0"),
         (config.optim.huber_delta_m > 0, "optim.huber_delta_m must be > 0"),
         (config.optim.grad_clip_norm >= 0, "optim.grad_clip_norm must be >= 0"),
+        (
+            config.optim.no_return_depth_m == 0
+            or config.model.depth_min_m < config.optim.no_return_depth_m < config.model.depth_max_m,
+            "optim.no_return_depth_m must be 0 (off) or inside the depth head's range "
+            f"({config.model.depth_min_m}, {config.model.depth_max_m}) m, got "
+            f"{config.optim.no_return_depth_m}",
+        ),
         (config.run.seed >= 0, "run.seed must be >= 0"),
         (config.run.device in ("auto", "cpu", "cuda"), "run.device must be auto, cpu or cuda"),
         (config.run.amp in ("auto", "off", "bf16", "fp16"), "run.amp must be auto/off/bf16/fp16"),
@@ -641,6 +651,22 @@ def _batches(
     yield from loader
 
 
+def _loss(
+    depth: torch.Tensor,
+    log_variance: torch.Tensor,
+    batch: dict[str, torch.Tensor],
+    optim: OptimConfig,
+) -> torch.Tensor:
+    return heteroscedastic_loss(
+        depth,
+        log_variance,
+        batch["depth"],
+        batch["valid"],
+        delta_m=optim.huber_delta_m,
+        no_return_depth_m=optim.no_return_depth_m,
+    )
+
+
 def _validate(
     model: nn.Module,
     val: data.SyntheticDataset,
@@ -659,9 +685,7 @@ def _validate(
             b = _to_device(cpu_batch, device)
             with _autocast(device, amp):
                 depth, log_variance = model(b["image"])
-            loss = heteroscedastic_loss(
-                depth, log_variance, b["depth"], b["valid"], delta_m=config.optim.huber_delta_m
-            )
+            loss = _loss(depth, log_variance, b, config.optim)
             sums.add(loss, depth, b)
     model.train(was_training)
     return sums.summary()
@@ -808,13 +832,7 @@ def train(
                 b = _to_device(cpu_batch, device)
                 with _autocast(device, amp):
                     depth, log_variance = model(b["image"])
-                loss = heteroscedastic_loss(
-                    depth,
-                    log_variance,
-                    b["depth"],
-                    b["valid"],
-                    delta_m=config.optim.huber_delta_m,
-                )
+                loss = _loss(depth, log_variance, b, config.optim)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()  # type: ignore[no-untyped-call]
                 if config.optim.grad_clip_norm:
