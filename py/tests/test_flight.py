@@ -221,3 +221,32 @@ def test_summary_counts_against_a_hand_made_record() -> None:
 def test_a_missing_simulator_says_where_it_looked(tmp_path: Path) -> None:
     with pytest.raises(flight.FlightError, match="make onboard"):
         flight.find_binary("asternav-sim", tmp_path / "nope")
+
+
+def test_accuracy_scores_the_backend_on_a_grid_through_the_scene(tmp_path: Path) -> None:
+    scene = wall_scene(tmp_path / "wall.json")
+    out = tmp_path / "accuracy.json"
+    argv = [str(sim_binary()), "accuracy", "--scene", str(scene), "--spacing", "1.0"]
+    done = subprocess.run(
+        [*argv, "--json", str(out)], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert done.returncode == 0, done.stderr
+    report = json.loads(out.read_text())
+    (row,) = report["scenes"]
+    # x = 0.5 .. 4.5 by y = -2.2 .. 1.8 in 1 m steps (0.3 m from the sides): 25 poses, less
+    # (2.5, -0.2), which is 0.05 m from the box's side.
+    assert row["poses"] == 24
+    assert row["frames"] + row["failed_frames"] == 24
+    assert row["frames"] > 0
+    assert report["all"]["frames"] == row["frames"]
+    assert (report["foreground_depth_m"], report["caution_sigmas"]) == (1.25, 1.0)
+    # The shipped model reads a matte box and the hall's floor within a few tens of
+    # centimetres, and the open hall beyond them as far: a scoring that compared the wrong
+    # planes, or counted nothing, would not.
+    assert row["surface_pixels"] > 0
+    assert 0.0 < row["l1_m"] < 0.25
+    assert row["beyond_pixels"] > 0
+    assert row["beyond_read_near_fraction"] < 0.5
+    bad = subprocess.run([*argv[:-1], "0"], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert bad.returncode != 0
+    assert "--spacing" in bad.stderr

@@ -25,6 +25,7 @@ use asternav_core::onboard::config::{Backend, OnboardConfig};
 use asternav_core::onboard::perception::{FIRST_FRAME_STEP_S, Perception};
 use asternav_core::onboard::pipeline::{Failsafe, load_bank};
 use asternav_core::onboard::telemetry::open_peer_session;
+use asternav_core::sim::accuracy::{AccuracySummary, DepthScore, ScoreLimits, survey_poses};
 use asternav_core::sim::faults::Fault;
 use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
 use asternav_core::sim::inprocess::InProcessPilot;
@@ -48,6 +49,9 @@ enum Commands {
     /// Render one frame of a scene, its true depth, and what the configured perception and
     /// planner make of it, into a folder of 16-bit PNGs and a JSON summary.
     Render(RenderArgs),
+    /// Score the configured depth backend against the renderer's true depth on a grid of
+    /// poses through each scene, and write the scores as JSON.
+    Accuracy(AccuracyArgs),
     /// Write a preset scene (the layout a seed gives) to a scene file.
     Scene {
         /// forest1, forest2, boxes or dark-objects.
@@ -172,6 +176,38 @@ struct RenderArgs {
     /// depth_estimated.png (mm), render.json.
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct AccuracyArgs {
+    /// A preset (forest1, forest2, boxes, dark-objects), `all`, or a scene file; repeatable.
+    #[arg(long, required = true)]
+    scene: Vec<String>,
+    /// A preset's layout seed, and the sensor noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Grid spacing of the poses along and across the course, m.
+    #[arg(long, default_value_t = 0.5)]
+    spacing: f64,
+    /// No pose nearer than this to an obstacle or the volume's sides, m.
+    #[arg(long, default_value_t = 0.3)]
+    clearance: f64,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
+    /// Where to write the scores' JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct SceneAccuracy {
+    name: String,
+    source: String,
+    poses: usize,
+    /// Frames whose estimate failed (the runtime's fail-safe), not scored.
+    failed_frames: u64,
+    #[serde(flatten)]
+    score: AccuracySummary,
 }
 
 #[derive(Serialize)]
@@ -329,6 +365,81 @@ fn render_frame(args: &RenderArgs) -> Result<()> {
     });
     std::fs::write(args.out.join("render.json"), format!("{summary:#}\n"))?;
     println!("{summary}");
+    Ok(())
+}
+
+fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
+    if !(args.spacing.is_finite() && args.spacing > 0.0) {
+        bail!(
+            "--spacing must be a positive number of metres, got {}",
+            args.spacing
+        );
+    }
+    if !(args.clearance.is_finite() && args.clearance >= 0.0) {
+        bail!("--clearance must be metres, >= 0, got {}", args.clearance);
+    }
+    let config = runtime_config(&args.runtime)?;
+    let (bank, mut renderer) = bank_and_renderer(&config)?;
+    let depths = &bank.manifest.depths_m;
+    let limits = ScoreLimits {
+        depth_range_m: (
+            depths.first().copied().unwrap_or_default(),
+            depths.last().copied().unwrap_or_default(),
+        ),
+        foreground_depth_m: config.planner.foreground_depth_m,
+        caution_sigmas: config.planner.caution_sigmas,
+    };
+    let mut perception = Perception::open(&config, &bank)?;
+    let mut frame = renderer.new_frame();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let mut all = DepthScore::default();
+    let mut rows = Vec::new();
+    for (source, scene) in scenes(&args.scene, args.seed)? {
+        let poses = survey_poses(&scene, args.spacing, args.clearance);
+        let mut score = DepthScore::default();
+        let mut failed_frames = 0;
+        for pose in &poses {
+            renderer
+                .render(&scene, pose, &mut rng, &mut frame)
+                .with_context(|| format!("{}: rendering at {:?}", scene.name, pose.position_m))?;
+            if perception.estimate(&frame.image.view()).is_err() {
+                failed_frames += 1;
+                continue;
+            }
+            score.add(
+                &frame.depth_m.view(),
+                &perception.depth_m(),
+                &perception.sigma_m(),
+                &limits,
+            );
+        }
+        all.merge(&score);
+        let row = SceneAccuracy {
+            name: scene.name.clone(),
+            source,
+            poses: poses.len(),
+            failed_frames,
+            score: score.summary(),
+        };
+        println!("{}", serde_json::to_string(&row)?);
+        rows.push(row);
+    }
+    let report = serde_json::json!({
+        "backend": perception.backend().name(),
+        "model": config.perception.model,
+        "seed": args.seed,
+        "spacing_m": args.spacing,
+        "clearance_m": args.clearance,
+        "depth_range_m": [limits.depth_range_m.0, limits.depth_range_m.1],
+        "foreground_depth_m": limits.foreground_depth_m,
+        "caution_sigmas": limits.caution_sigmas,
+        "scenes": rows,
+        "all": all.summary(),
+    });
+    if let Some(path) = &args.json {
+        std::fs::write(path, format!("{report:#}\n"))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     Ok(())
 }
 
@@ -547,6 +658,7 @@ fn main() {
     let result = match &cli.command {
         Commands::Flight(args) => run_flights(args),
         Commands::Render(args) => render_frame(args),
+        Commands::Accuracy(args) => score_accuracy(args),
         Commands::Scene {
             preset: name,
             seed,

@@ -15,6 +15,8 @@
 //! - [`flight`] owns one closed-loop flight and its outcome, driving any [`flight::Pilot`]:
 //!   the runtime's perception in this process (`inprocess`) or the unmodified
 //!   `asternav-onboard` over Zenoh and MAVLink (`sitl`), both with the `onboard` feature.
+//! - [`accuracy`] owns scoring a depth backend against the renderer's true depth on a grid
+//!   of poses through a scene (`asternav-sim accuracy`).
 //! - [`faults`] owns the faults a software-in-the-loop flight can inject, and their text form.
 //!
 //! Frame: the world frame has x forward along the course, y left and z up, in metres;
@@ -22,6 +24,7 @@
 
 use std::path::PathBuf;
 
+pub mod accuracy;
 pub mod faults;
 pub mod flight;
 mod geometry;
