@@ -3,16 +3,18 @@
     L = Huber_delta(Z_pred, Z_gt) * exp(-s) + s / 2,    s = log Upsilon^2 (the log-variance)
 
 per pixel, averaged over the valid pixels of the whole batch (pixels with a real surface;
-``valid`` false marks "no return", where there is no depth to learn). Masking them, as the
-paper does, leaves the network free to read empty space as near, and a planner then dodges
-it. With ``no_return_depth_m`` set, a no-return pixel is supervised one-sidedly instead: a
-prediction nearer than that depth counts as an error of ``depth - no_return_depth_m``, one
-at or beyond it as none, in the same Eq. 5 form (so its variance is learned too). The form follows
+``valid`` false marks "no return", where there is no depth to learn). The form follows
 Kendall and Gal's aleatoric loss, as Ajna uses it: a pixel may buy a smaller weight on its
 error by declaring a larger variance, at the price of ``s / 2``. For errors inside the
 Huber threshold (``0.5 e^2``) the optimum is ``exp(s) = e^2``, so ``exp(s / 2)`` reads as a
 standard deviation in metres; beyond it the penalty grows linearly, so a few badly wrong
 pixels (edges, dot-free regions) cannot dominate the batch.
+
+Masking the no-return pixels, as the paper does, leaves the network free to read empty
+space as near, and a planner then dodges it. With ``no_return_depth_m`` set they are
+supervised one-sidedly instead, and the mean runs over all pixels: a prediction nearer than
+that depth counts as an error of ``depth - no_return_depth_m``, one at or beyond it as none,
+in the same form (so their variance is learned too).
 
 Huber_delta(e) = 0.5 e^2 for |e| <= delta, else delta (|e| - delta / 2) (torch's
 ``huber_loss``, in metres).

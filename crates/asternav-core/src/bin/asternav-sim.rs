@@ -411,7 +411,7 @@ fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
                 &perception.depth_m(),
                 &perception.sigma_m(),
                 &limits,
-            );
+            )?;
         }
         all.merge(&score);
         let row = SceneAccuracy {

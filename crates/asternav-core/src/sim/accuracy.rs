@@ -17,6 +17,7 @@ use ndarray::{ArrayView2, Zip};
 use serde::Serialize;
 
 use super::scene::{Pose, Scene};
+use crate::error::{Error, Result};
 
 /// The depths and the planner test a score uses.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -59,17 +60,26 @@ pub struct AccuracySummary {
 
 impl DepthScore {
     /// Scores one frame: `truth` from the renderer (0 where nothing is hit), `estimate` and
-    /// `sigma` from the backend, all of one shape.
-    ///
-    /// # Panics
-    /// If the shapes differ (the caller makes all three for the same camera).
+    /// `sigma` from the backend, all of one shape (an error names the plane that differs).
     pub fn add(
         &mut self,
         truth: &ArrayView2<'_, f32>,
         estimate: &ArrayView2<'_, f32>,
         sigma: &ArrayView2<'_, f32>,
         limits: &ScoreLimits,
-    ) {
+    ) -> Result<()> {
+        for (name, plane) in [("estimate", estimate), ("sigma", sigma)] {
+            if plane.dim() != truth.dim() {
+                return Err(Error::invalid(
+                    name,
+                    format!(
+                        "shape {:?} differs from the true depth's {:?}",
+                        plane.dim(),
+                        truth.dim()
+                    ),
+                ));
+            }
+        }
         let (near_m, far_m) = limits.depth_range_m;
         self.frames += 1;
         Zip::from(truth)
@@ -90,6 +100,7 @@ impl DepthScore {
                     self.beyond_read_near += u64::from(!far_enough);
                 }
             });
+        Ok(())
     }
 
     /// Adds another score's sums to this one's.
@@ -177,7 +188,9 @@ mod tests {
         let estimate = array![[1.1_f32, 1.5, 2.4], [1.3, 1.0, 0.9]];
         let sigma = array![[0.2_f32, 0.2, 0.1], [0.1, 0.0, 0.0]];
         let mut score = DepthScore::default();
-        score.add(&truth.view(), &estimate.view(), &sigma.view(), &LIMITS);
+        score
+            .add(&truth.view(), &estimate.view(), &sigma.view(), &LIMITS)
+            .unwrap();
         let summary = score.summary();
         assert_eq!(summary.frames, 1);
         assert_eq!(summary.surface_pixels, 2);
@@ -191,15 +204,33 @@ mod tests {
     fn a_nan_estimate_counts_as_near_and_empty_classes_are_nan() {
         let truth = array![[0.0_f32]];
         let mut score = DepthScore::default();
-        score.add(
-            &truth.view(),
-            &array![[f32::NAN]].view(),
-            &array![[0.0_f32]].view(),
-            &LIMITS,
-        );
+        score
+            .add(
+                &truth.view(),
+                &array![[f32::NAN]].view(),
+                &array![[0.0_f32]].view(),
+                &LIMITS,
+            )
+            .unwrap();
         let summary = score.summary();
         assert_eq!(summary.beyond_read_near_fraction, 1.0);
         assert!(summary.l1_m.is_nan() && summary.l1_pct.is_nan());
+    }
+
+    #[test]
+    fn planes_of_another_shape_are_named() {
+        let truth = array![[1.0_f32, 2.0]];
+        let mut score = DepthScore::default();
+        let err = score
+            .add(
+                &truth.view(),
+                &truth.view(),
+                &array![[0.0_f32]].view(),
+                &LIMITS,
+            )
+            .unwrap_err();
+        assert!(err.to_string().contains("sigma"), "{err}");
+        assert_eq!(score, DepthScore::default());
     }
 
     #[test]
@@ -255,10 +286,15 @@ mod tests {
         let sigma = array![[0.0_f32, 0.0]];
         let mut whole = DepthScore::default();
         let (mut first, mut second) = (DepthScore::default(), DepthScore::default());
-        whole.add(&truth.view(), &a.view(), &sigma.view(), &LIMITS);
-        whole.add(&truth.view(), &b.view(), &sigma.view(), &LIMITS);
-        first.add(&truth.view(), &a.view(), &sigma.view(), &LIMITS);
-        second.add(&truth.view(), &b.view(), &sigma.view(), &LIMITS);
+        let mut add = |score: &mut DepthScore, estimate: &ndarray::Array2<f32>| {
+            score
+                .add(&truth.view(), &estimate.view(), &sigma.view(), &LIMITS)
+                .unwrap();
+        };
+        add(&mut whole, &a);
+        add(&mut whole, &b);
+        add(&mut first, &a);
+        add(&mut second, &b);
         first.merge(&second);
         assert_eq!(first, whole);
         assert_eq!(whole.summary().beyond_read_near_fraction, 0.5);
