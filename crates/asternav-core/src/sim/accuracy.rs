@@ -286,7 +286,7 @@ mod tests {
         let sigma = array![[0.0_f32, 0.0]];
         let mut whole = DepthScore::default();
         let (mut first, mut second) = (DepthScore::default(), DepthScore::default());
-        let mut add = |score: &mut DepthScore, estimate: &ndarray::Array2<f32>| {
+        let add = |score: &mut DepthScore, estimate: &ndarray::Array2<f32>| {
             score
                 .add(&truth.view(), &estimate.view(), &sigma.view(), &LIMITS)
                 .unwrap();
