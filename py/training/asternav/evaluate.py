@@ -108,9 +108,11 @@ class Accumulator:
         if len(shapes) != 1:
             raise ValueError(f"evaluate: arrays differ in shape: {sorted(shapes)}")
         mask = np.asarray(valid, dtype=bool)
+        depth_all = np.asarray(depth, dtype=np.float64)
+        sigma_all = np.exp(0.5 * np.asarray(log_variance, dtype=np.float64))
         z = np.asarray(target, dtype=np.float64)[mask]
-        pred = np.asarray(depth, dtype=np.float64)[mask]
-        sigma = np.exp(0.5 * np.asarray(log_variance, dtype=np.float64)[mask])
+        pred = depth_all[mask]
+        sigma = sigma_all[mask]
         error = pred - z
         absolute = np.abs(error)
         self.frames += int(np.shape(depth)[0])
@@ -136,9 +138,7 @@ class Accumulator:
         self.bin_sigma += np.bincount(bins, sigma, minlength=m)
         self.bin_abs += np.bincount(bins, absolute, minlength=m)
         self.bin_sq += np.bincount(bins, error**2, minlength=m)
-        empty = ~mask
-        empty_depth = np.asarray(depth, dtype=np.float64)[empty]
-        empty_sigma = np.exp(0.5 * np.asarray(log_variance, dtype=np.float64)[empty])
+        empty_depth, empty_sigma = depth_all[~mask], sigma_all[~mask]
         self.no_return_pixels += int(empty_depth.size)
         self.no_return_near += int((empty_depth - empty_sigma < PLANNER_FOREGROUND_DEPTH_M).sum())
         self.no_return_depth_sum += float(empty_depth.sum())
