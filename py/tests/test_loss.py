@@ -87,6 +87,17 @@ def test_no_return_pixels_are_held_beyond_a_depth_one_sidedly() -> None:
     assert depth.grad.flatten().tolist() == pytest.approx([-0.1 / 3, -0.4 / 3, 0.0], rel=1e-5)
     masked = heteroscedastic_loss(depth, log_variance, target, valid, delta_m=0.1)
     assert masked.item() == pytest.approx(0.015, rel=1e-5)
+    # Weighted 0.25 each, the two no-return pixels count as half a surface pixel together.
+    weighted = heteroscedastic_loss(
+        depth, log_variance, target, valid, no_return_depth_m=2.5, no_return_weight=0.25
+    )
+    expected_weighted = (
+        0.015 + 0.25 * (0.045 * 4 + 0.5 * math.log(0.25)) + 0.25 * 0.5 * math.log(0.5)
+    ) / 1.5
+    assert weighted.item() == pytest.approx(expected_weighted, rel=1e-5)
+    # A weight with the supervision off changes nothing: the pixels stay masked.
+    off = heteroscedastic_loss(depth, log_variance, target, valid, no_return_weight=0.25)
+    assert off.item() == pytest.approx(0.015, rel=1e-5)
 
 
 def test_bad_arguments_are_errors() -> None:
@@ -97,3 +108,5 @@ def test_bad_arguments_are_errors() -> None:
         heteroscedastic_loss(a, a, a, a.bool(), delta_m=0.0)
     with pytest.raises(ValueError, match="no_return_depth_m"):
         heteroscedastic_loss(a, a, a, a.bool(), no_return_depth_m=-1.0)
+    with pytest.raises(ValueError, match="no_return_weight"):
+        heteroscedastic_loss(a, a, a, a.bool(), no_return_depth_m=2.5, no_return_weight=0.0)

@@ -89,6 +89,7 @@ def test_asternet_config_is_the_default_recipe() -> None:
         ("[data.synth]\nno_such_field = 1\n", "no_such_field"),
         ("[optim]\nno_return_depth_m = 3.0\n", r"optim.no_return_depth_m.*\(0.4, 2.75\).*3.0"),
         ("[optim]\nno_return_depth_m = -1.0\n", "optim.no_return_depth_m"),
+        ("[optim]\nno_return_weight = 0.0\n", "optim.no_return_weight must be > 0"),
         ("[optim\n", "unreadable TOML"),
     ],
 )

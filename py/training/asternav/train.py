@@ -138,6 +138,9 @@ class OptimConfig:
     no_return_depth_m: float = 0.0
     """Supervise "no return" pixels (no surface in range) to read at least this far, metres;
     0 masks them out of the loss, as the paper's Eq. 5 does (see :mod:`asternav.loss`)."""
+    no_return_weight: float = 1.0
+    """Weight of each supervised no-return pixel in the loss's mean, against 1 for a pixel
+    with a surface."""
     grad_clip_norm: float = 0.0
     """Clip the gradient's global norm to this value (0 = no clipping)."""
 
@@ -251,6 +254,7 @@ def validate(config: TrainConfig) -> None:
             f"({config.model.depth_min_m}, {config.model.depth_max_m}) m, got "
             f"{config.optim.no_return_depth_m}",
         ),
+        (config.optim.no_return_weight > 0, "optim.no_return_weight must be > 0"),
         (config.run.seed >= 0, "run.seed must be >= 0"),
         (config.run.device in ("auto", "cpu", "cuda"), "run.device must be auto, cpu or cuda"),
         (config.run.amp in ("auto", "off", "bf16", "fp16"), "run.amp must be auto/off/bf16/fp16"),
@@ -664,6 +668,7 @@ def _loss(
         batch["valid"],
         delta_m=optim.huber_delta_m,
         no_return_depth_m=optim.no_return_depth_m,
+        no_return_weight=optim.no_return_weight,
     )
 
 
