@@ -247,6 +247,11 @@ def test_accuracy_scores_the_backend_on_a_grid_through_the_scene(tmp_path: Path)
     assert 0.0 < row["l1_m"] < 0.25
     assert row["beyond_pixels"] > 0
     assert row["beyond_read_near_fraction"] < 0.5
+    # Every scored pixel is counted at one bank plane, and the planes are the bank's.
+    assert [plane["depth_m"] for plane in row["per_plane"]] == report["planes_m"]
+    assert report["planes_m"][0] == 0.5
+    assert report["planes_m"][-1] == 2.5
+    assert sum(plane["pixels"] for plane in row["per_plane"]) == row["surface_pixels"]
     bad = subprocess.run([*argv[:-1], "0"], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert bad.returncode != 0
     assert "--spacing" in bad.stderr

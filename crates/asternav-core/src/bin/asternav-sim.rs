@@ -380,23 +380,19 @@ fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
     }
     let config = runtime_config(&args.runtime)?;
     let (bank, mut renderer) = bank_and_renderer(&config)?;
-    let depths = &bank.manifest.depths_m;
     let limits = ScoreLimits {
-        depth_range_m: (
-            depths.first().copied().unwrap_or_default(),
-            depths.last().copied().unwrap_or_default(),
-        ),
+        planes_m: bank.manifest.depths_m.clone(),
         foreground_depth_m: config.planner.foreground_depth_m,
         caution_sigmas: config.planner.caution_sigmas,
     };
     let mut perception = Perception::open(&config, &bank)?;
     let mut frame = renderer.new_frame();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-    let mut all = DepthScore::default();
+    let mut all = DepthScore::new(limits.clone());
     let mut rows = Vec::new();
     for (source, scene) in scenes(&args.scene, args.seed)? {
         let poses = survey_poses(&scene, args.spacing, args.clearance);
-        let mut score = DepthScore::default();
+        let mut score = DepthScore::new(limits.clone());
         let mut failed_frames = 0;
         for pose in &poses {
             renderer
@@ -410,10 +406,9 @@ fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
                 &frame.depth_m.view(),
                 &perception.depth_m(),
                 &perception.sigma_m(),
-                &limits,
             )?;
         }
-        all.merge(&score);
+        all.merge(&score)?;
         let row = SceneAccuracy {
             name: scene.name.clone(),
             source,
@@ -430,7 +425,7 @@ fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
         "seed": args.seed,
         "spacing_m": args.spacing,
         "clearance_m": args.clearance,
-        "depth_range_m": [limits.depth_range_m.0, limits.depth_range_m.1],
+        "planes_m": limits.planes_m,
         "foreground_depth_m": limits.foreground_depth_m,
         "caution_sigmas": limits.caution_sigmas,
         "scenes": rows,

@@ -20,29 +20,77 @@ use super::scene::{Pose, Scene};
 use crate::error::{Error, Result};
 
 /// The depths and the planner test a score uses.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ScoreLimits {
-    /// The bank's nearest and farthest planes, m: surfaces between them are scored.
-    pub depth_range_m: (f64, f64),
+    /// The bank's depth planes, m, nearest first: surfaces from the first to the last are
+    /// scored, each also at the plane nearest its true depth.
+    pub planes_m: Vec<f64>,
     /// The planner's Z_F, m.
     pub foreground_depth_m: f64,
     /// The planner's caution, in standard deviations.
     pub caution_sigmas: f64,
 }
 
-/// Running sums of the scores of many frames.
-#[derive(Debug, Clone, Default, PartialEq)]
+impl ScoreLimits {
+    /// The nearest and farthest planes, m (NaN without planes, so nothing is a surface).
+    fn depth_range_m(&self) -> (f64, f64) {
+        match (self.planes_m.first(), self.planes_m.last()) {
+            (Some(&near), Some(&far)) => (near, far),
+            _ => (f64::NAN, f64::NAN),
+        }
+    }
+
+    /// The index of the plane nearest to `z`.
+    fn nearest_plane(&self, z: f64) -> usize {
+        let distance = |i: usize| (self.planes_m[i] - z).abs();
+        (0..self.planes_m.len())
+            .min_by(|&a, &b| distance(a).total_cmp(&distance(b)))
+            .unwrap_or_default()
+    }
+}
+
+/// Running sums over the surface pixels of one class (all, or one plane's).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct SurfaceSums {
+    pixels: u64,
+    abs_m: f64,
+    rel: f64,
+    signed_m: f64,
+    sigma_m: f64,
+}
+
+impl SurfaceSums {
+    fn add(&mut self, z: f64, estimate: f64, sigma: f64) {
+        let error = estimate - z;
+        self.pixels += 1;
+        self.abs_m += error.abs();
+        self.rel += error.abs() / z;
+        self.signed_m += error;
+        self.sigma_m += sigma;
+    }
+
+    fn merge(&mut self, other: &Self) {
+        self.pixels += other.pixels;
+        self.abs_m += other.abs_m;
+        self.rel += other.rel;
+        self.signed_m += other.signed_m;
+        self.sigma_m += other.sigma_m;
+    }
+}
+
+/// Running sums of the scores of many frames, under one set of [`ScoreLimits`].
+#[derive(Debug, Clone, PartialEq)]
 pub struct DepthScore {
+    limits: ScoreLimits,
     frames: u64,
-    surface_pixels: u64,
-    sum_abs_m: f64,
-    sum_rel: f64,
+    surface: SurfaceSums,
+    per_plane: Vec<SurfaceSums>,
     beyond_pixels: u64,
     beyond_read_near: u64,
 }
 
 /// What a [`DepthScore`] adds up to; NaN where its class had no pixel.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct AccuracySummary {
     /// Frames scored.
     pub frames: u64,
@@ -52,13 +100,55 @@ pub struct AccuracySummary {
     pub l1_m: f64,
     /// Their mean |Ẑ − Z| / Z, per cent.
     pub l1_pct: f64,
+    /// Their mean Ẑ − Z, m: positive where the backend reads too far.
+    pub bias_m: f64,
+    /// The same for the pixels nearest each bank plane, nearest first.
+    pub per_plane: Vec<PlaneAccuracy>,
     /// Pixels with nothing inside the bank's range.
     pub beyond_pixels: u64,
     /// The share of those that the planner would dodge (Ẑ − c·σ < Z_F), 0–1.
     pub beyond_read_near_fraction: f64,
 }
 
+/// The surface scores of the pixels whose true depth is nearest one bank plane.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PlaneAccuracy {
+    /// The plane, m.
+    pub depth_m: f64,
+    /// Pixels counted at it.
+    pub pixels: u64,
+    /// Their mean |Ẑ − Z|, m.
+    pub l1_m: f64,
+    /// Their mean |Ẑ − Z| / Z, per cent.
+    pub l1_pct: f64,
+    /// Their mean Ẑ − Z, m.
+    pub bias_m: f64,
+    /// Their mean predicted σ, m.
+    pub mean_sigma_m: f64,
+}
+
+fn mean(total: f64, count: u64) -> f64 {
+    if count == 0 {
+        f64::NAN
+    } else {
+        total / count as f64
+    }
+}
+
 impl DepthScore {
+    /// An empty score under `limits`.
+    pub fn new(limits: ScoreLimits) -> Self {
+        let per_plane = vec![SurfaceSums::default(); limits.planes_m.len()];
+        Self {
+            limits,
+            frames: 0,
+            surface: SurfaceSums::default(),
+            per_plane,
+            beyond_pixels: 0,
+            beyond_read_near: 0,
+        }
+    }
+
     /// Scores one frame: `truth` from the renderer (0 where nothing is hit), `estimate` and
     /// `sigma` from the backend, all of one shape (an error names the plane that differs).
     pub fn add(
@@ -66,7 +156,6 @@ impl DepthScore {
         truth: &ArrayView2<'_, f32>,
         estimate: &ArrayView2<'_, f32>,
         sigma: &ArrayView2<'_, f32>,
-        limits: &ScoreLimits,
     ) -> Result<()> {
         for (name, plane) in [("estimate", estimate), ("sigma", sigma)] {
             if plane.dim() != truth.dim() {
@@ -80,7 +169,7 @@ impl DepthScore {
                 ));
             }
         }
-        let (near_m, far_m) = limits.depth_range_m;
+        let (near_m, far_m) = self.limits.depth_range_m();
         self.frames += 1;
         Zip::from(truth)
             .and(estimate)
@@ -88,45 +177,63 @@ impl DepthScore {
             .for_each(|&z, &estimate, &sigma| {
                 let (z, estimate, sigma) = (f64::from(z), f64::from(estimate), f64::from(sigma));
                 if z >= near_m && z <= far_m {
-                    let error = (estimate - z).abs();
-                    self.surface_pixels += 1;
-                    self.sum_abs_m += error;
-                    self.sum_rel += error / z;
+                    self.surface.add(z, estimate, sigma);
+                    self.per_plane[self.limits.nearest_plane(z)].add(z, estimate, sigma);
                 } else if z <= 0.0 || z > far_m {
                     self.beyond_pixels += 1;
                     // A NaN estimate fails this test and counts as near: unsure is nearer.
-                    let far_enough =
-                        estimate - limits.caution_sigmas * sigma >= limits.foreground_depth_m;
+                    let far_enough = estimate - self.limits.caution_sigmas * sigma
+                        >= self.limits.foreground_depth_m;
                     self.beyond_read_near += u64::from(!far_enough);
                 }
             });
         Ok(())
     }
 
-    /// Adds another score's sums to this one's.
-    pub fn merge(&mut self, other: &Self) {
+    /// Adds another score's sums to this one's; both must be under the same limits.
+    pub fn merge(&mut self, other: &Self) -> Result<()> {
+        if other.limits != self.limits {
+            return Err(Error::invalid(
+                "score",
+                format!(
+                    "limits {:?} differ from this score's {:?}",
+                    other.limits, self.limits
+                ),
+            ));
+        }
         self.frames += other.frames;
-        self.surface_pixels += other.surface_pixels;
-        self.sum_abs_m += other.sum_abs_m;
-        self.sum_rel += other.sum_rel;
+        self.surface.merge(&other.surface);
+        for (mine, theirs) in self.per_plane.iter_mut().zip(&other.per_plane) {
+            mine.merge(theirs);
+        }
         self.beyond_pixels += other.beyond_pixels;
         self.beyond_read_near += other.beyond_read_near;
+        Ok(())
     }
 
     /// The means so far.
     pub fn summary(&self) -> AccuracySummary {
-        let mean = |total: f64, count: u64| {
-            if count == 0 {
-                f64::NAN
-            } else {
-                total / count as f64
-            }
-        };
+        let surface = &self.surface;
         AccuracySummary {
             frames: self.frames,
-            surface_pixels: self.surface_pixels,
-            l1_m: mean(self.sum_abs_m, self.surface_pixels),
-            l1_pct: 100.0 * mean(self.sum_rel, self.surface_pixels),
+            surface_pixels: surface.pixels,
+            l1_m: mean(surface.abs_m, surface.pixels),
+            l1_pct: 100.0 * mean(surface.rel, surface.pixels),
+            bias_m: mean(surface.signed_m, surface.pixels),
+            per_plane: self
+                .limits
+                .planes_m
+                .iter()
+                .zip(&self.per_plane)
+                .map(|(&depth_m, sums)| PlaneAccuracy {
+                    depth_m,
+                    pixels: sums.pixels,
+                    l1_m: mean(sums.abs_m, sums.pixels),
+                    l1_pct: 100.0 * mean(sums.rel, sums.pixels),
+                    bias_m: mean(sums.signed_m, sums.pixels),
+                    mean_sigma_m: mean(sums.sigma_m, sums.pixels),
+                })
+                .collect(),
             beyond_pixels: self.beyond_pixels,
             beyond_read_near_fraction: mean(self.beyond_read_near as f64, self.beyond_pixels),
         }
@@ -173,43 +280,59 @@ mod tests {
 
     use super::*;
 
-    const LIMITS: ScoreLimits = ScoreLimits {
-        depth_range_m: (0.5, 2.5),
-        foreground_depth_m: 1.25,
-        caution_sigmas: 1.0,
-    };
+    fn limits() -> ScoreLimits {
+        ScoreLimits {
+            planes_m: vec![0.5, 1.0, 1.5, 2.0, 2.5],
+            foreground_depth_m: 1.25,
+            caution_sigmas: 1.0,
+        }
+    }
 
     #[test]
     fn pixels_are_scored_by_their_class() {
         // Surfaces at 1 m (read 1.1) and 2 m (read 1.5); nothing hit, read 2.4 ± 0.1
         // (cautious 2.3: far) and 1.3 ± 0.1 (cautious 1.2: near); a wall beyond the bank at
         // 4 m read 1.0 (near); a surface at 0.3 m, nearer than the bank, not scored.
-        let truth = array![[1.0_f32, 2.0, 0.0], [0.0, 4.0, 0.3]];
-        let estimate = array![[1.1_f32, 1.5, 2.4], [1.3, 1.0, 0.9]];
-        let sigma = array![[0.2_f32, 0.2, 0.1], [0.1, 0.0, 0.0]];
-        let mut score = DepthScore::default();
+        // A surface at 1.2 m (read 1.0 ± 0.4) falls to the 1 m plane, nearer than 1.5 m.
+        let truth = array![[1.0_f32, 2.0, 0.0, 1.2], [0.0, 4.0, 0.3, 0.0]];
+        let estimate = array![[1.1_f32, 1.5, 2.4, 1.0], [1.3, 1.0, 0.9, 2.6]];
+        let sigma = array![[0.2_f32, 0.2, 0.1, 0.4], [0.1, 0.0, 0.0, 0.0]];
+        let mut score = DepthScore::new(limits());
         score
-            .add(&truth.view(), &estimate.view(), &sigma.view(), &LIMITS)
+            .add(&truth.view(), &estimate.view(), &sigma.view())
             .unwrap();
         let summary = score.summary();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-5;
         assert_eq!(summary.frames, 1);
-        assert_eq!(summary.surface_pixels, 2);
-        assert!((summary.l1_m - 0.3).abs() < 1e-6, "{summary:?}");
-        assert!((summary.l1_pct - 100.0 * (0.1 + 0.25) / 2.0).abs() < 1e-4);
-        assert_eq!(summary.beyond_pixels, 3);
-        assert!((summary.beyond_read_near_fraction - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(summary.surface_pixels, 3);
+        assert!(close(summary.l1_m, (0.1 + 0.5 + 0.2) / 3.0), "{summary:?}");
+        assert!(close(
+            summary.l1_pct,
+            100.0 * (0.1 + 0.25 + 0.2 / 1.2) / 3.0
+        ));
+        assert!(close(summary.bias_m, (0.1 - 0.5 - 0.2) / 3.0));
+        assert_eq!(summary.beyond_pixels, 4);
+        assert!((summary.beyond_read_near_fraction - 2.0 / 4.0).abs() < 1e-12);
+        let planes: Vec<_> = summary.per_plane.iter().map(|p| p.pixels).collect();
+        assert_eq!(planes, [0, 2, 0, 1, 0]);
+        let (one, two) = (summary.per_plane[1], summary.per_plane[3]);
+        assert!(one.depth_m == 1.0 && two.depth_m == 2.0);
+        assert!(close(one.l1_m, 0.15) && close(one.bias_m, -0.05), "{one:?}");
+        assert!(close(one.l1_pct, 100.0 * (0.1 + 0.2 / 1.2) / 2.0));
+        assert!(close(one.mean_sigma_m, 0.3));
+        assert!(close(two.l1_pct, 25.0) && close(two.bias_m, -0.5));
+        assert!(summary.per_plane[0].l1_m.is_nan());
     }
 
     #[test]
     fn a_nan_estimate_counts_as_near_and_empty_classes_are_nan() {
         let truth = array![[0.0_f32]];
-        let mut score = DepthScore::default();
+        let mut score = DepthScore::new(limits());
         score
             .add(
                 &truth.view(),
                 &array![[f32::NAN]].view(),
                 &array![[0.0_f32]].view(),
-                &LIMITS,
             )
             .unwrap();
         let summary = score.summary();
@@ -220,17 +343,12 @@ mod tests {
     #[test]
     fn planes_of_another_shape_are_named() {
         let truth = array![[1.0_f32, 2.0]];
-        let mut score = DepthScore::default();
+        let mut score = DepthScore::new(limits());
         let err = score
-            .add(
-                &truth.view(),
-                &truth.view(),
-                &array![[0.0_f32]].view(),
-                &LIMITS,
-            )
+            .add(&truth.view(), &truth.view(), &array![[0.0_f32]].view())
             .unwrap_err();
         assert!(err.to_string().contains("sigma"), "{err}");
-        assert_eq!(score, DepthScore::default());
+        assert_eq!(score, DepthScore::new(limits()));
     }
 
     #[test]
@@ -284,19 +402,26 @@ mod tests {
         let truth = array![[1.0_f32, 0.0]];
         let (a, b) = (array![[1.2_f32, 1.0]], array![[0.9_f32, 2.0]]);
         let sigma = array![[0.0_f32, 0.0]];
-        let mut whole = DepthScore::default();
-        let (mut first, mut second) = (DepthScore::default(), DepthScore::default());
+        let mut whole = DepthScore::new(limits());
+        let (mut first, mut second) = (whole.clone(), whole.clone());
         let add = |score: &mut DepthScore, estimate: &ndarray::Array2<f32>| {
             score
-                .add(&truth.view(), &estimate.view(), &sigma.view(), &LIMITS)
+                .add(&truth.view(), &estimate.view(), &sigma.view())
                 .unwrap();
         };
         add(&mut whole, &a);
         add(&mut whole, &b);
         add(&mut first, &a);
         add(&mut second, &b);
-        first.merge(&second);
+        first.merge(&second).unwrap();
         assert_eq!(first, whole);
         assert_eq!(whole.summary().beyond_read_near_fraction, 0.5);
+        let other = DepthScore::new(ScoreLimits {
+            caution_sigmas: 2.0,
+            ..limits()
+        });
+        let err = first.merge(&other).unwrap_err();
+        assert!(err.to_string().contains("limits"), "{err}");
+        assert_eq!(first, whole);
     }
 }
