@@ -255,3 +255,24 @@ def test_accuracy_scores_the_backend_on_a_grid_through_the_scene(tmp_path: Path)
     bad = subprocess.run([*argv[:-1], "0"], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert bad.returncode != 0
     assert "--spacing" in bad.stderr
+
+
+def test_wall_sweep_scores_a_wall_at_each_depth(tmp_path: Path) -> None:
+    out = tmp_path / "walls.json"
+    argv = [str(sim_binary()), "wall-sweep", "--step", "0.5"]
+    done = subprocess.run(
+        [*argv, "--json", str(out)], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert done.returncode == 0, done.stderr
+    report = json.loads(out.read_text())
+    walls = report["walls"]
+    assert [wall["depth_m"] for wall in walls] == [0.5, 1.0, 1.5, 2.0, 2.5]
+    for wall in walls:
+        # The wall fills the view (every pixel is scored), and the shipped model reads a
+        # matte wall on one of its bank's planes within 10 %.
+        assert wall["surface_pixels"] == 384 * 288, wall
+        assert abs(wall["median_estimate_m"] - wall["depth_m"]) < 0.1 * wall["depth_m"], wall
+    assert len(done.stdout.splitlines()) == 1 + len(walls)
+    bad = subprocess.run([*argv[:-1], "0"], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert bad.returncode != 0
+    assert "--step" in bad.stderr

@@ -25,7 +25,9 @@ use asternav_core::onboard::config::{Backend, OnboardConfig};
 use asternav_core::onboard::perception::{FIRST_FRAME_STEP_S, Perception};
 use asternav_core::onboard::pipeline::{Failsafe, load_bank};
 use asternav_core::onboard::telemetry::open_peer_session;
-use asternav_core::sim::accuracy::{AccuracySummary, DepthScore, ScoreLimits, survey_poses};
+use asternav_core::sim::accuracy::{
+    AccuracySummary, DepthScore, ScoreLimits, survey_poses, sweep_depths, wall_scene,
+};
 use asternav_core::sim::faults::Fault;
 use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
 use asternav_core::sim::inprocess::InProcessPilot;
@@ -52,6 +54,10 @@ enum Commands {
     /// Score the configured depth backend against the renderer's true depth on a grid of
     /// poses through each scene, and write the scores as JSON.
     Accuracy(AccuracyArgs),
+    /// Score the configured depth backend on a matte wall square to the view, at depths
+    /// from the bank's near plane to its far one in steps finer than its planes: whether it
+    /// reads the depths between the planes, or snaps to them.
+    WallSweep(WallSweepArgs),
     /// Write a preset scene (the layout a seed gives) to a scene file.
     Scene {
         /// forest1, forest2, boxes or dark-objects.
@@ -176,6 +182,24 @@ struct RenderArgs {
     /// depth_estimated.png (mm), render.json.
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct WallSweepArgs {
+    /// Step between the wall's depths, m.
+    #[arg(long, default_value_t = 0.0625)]
+    step: f64,
+    /// The wall's albedo, in (0, 1].
+    #[arg(long, default_value_t = 0.5)]
+    albedo: f64,
+    /// The sensor noise's seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
+    /// Where to write the scores' JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -368,6 +392,92 @@ fn render_frame(args: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// The scoring limits of the config's planner over the bank's planes.
+fn score_limits(config: &OnboardConfig, bank: &PsfBank) -> ScoreLimits {
+    ScoreLimits {
+        planes_m: bank.manifest.depths_m.clone(),
+        foreground_depth_m: config.planner.foreground_depth_m,
+        caution_sigmas: config.planner.caution_sigmas,
+    }
+}
+
+#[derive(Serialize)]
+struct WallDepth {
+    depth_m: f64,
+    /// The median estimate over the wall's pixels, m.
+    median_estimate_m: f64,
+    #[serde(flatten)]
+    score: AccuracySummary,
+}
+
+fn sweep_wall(args: &WallSweepArgs) -> Result<()> {
+    if !(args.step.is_finite() && args.step > 0.0) {
+        bail!(
+            "--step must be a positive number of metres, got {}",
+            args.step
+        );
+    }
+    if !(args.albedo > 0.0 && args.albedo <= 1.0) {
+        bail!("--albedo must be in (0, 1], got {}", args.albedo);
+    }
+    let config = runtime_config(&args.runtime)?;
+    let (bank, mut renderer) = bank_and_renderer(&config)?;
+    let limits = score_limits(&config, &bank);
+    let (near_m, far_m) = match (limits.planes_m.first(), limits.planes_m.last()) {
+        (Some(&near), Some(&far)) => (near, far),
+        _ => bail!("the bank has no depth planes"),
+    };
+    let mut perception = Perception::open(&config, &bank)?;
+    let mut frame = renderer.new_frame();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let mut rows = Vec::new();
+    println!("depth_m  median_estimate_m  l1_pct  bias_m");
+    for depth_m in sweep_depths(near_m, far_m, args.step) {
+        let scene = wall_scene(depth_m, args.albedo);
+        renderer
+            .render(&scene, &scene.start, &mut rng, &mut frame)
+            .with_context(|| format!("rendering {}", scene.name))?;
+        if let Err(failsafe) = perception.estimate(&frame.image.view()) {
+            bail!("{}: the estimate failed ({})", scene.name, failsafe.name());
+        }
+        let mut score = DepthScore::new(limits.clone());
+        let estimate = perception.depth_m();
+        score.add(&frame.depth_m.view(), &estimate, &perception.sigma_m())?;
+        let mut on_wall: Vec<f64> = frame
+            .depth_m
+            .iter()
+            .zip(estimate.iter())
+            .filter(|&(&z, _)| (f64::from(z) - depth_m).abs() < 1e-3)
+            .map(|(_, &estimate)| f64::from(estimate))
+            .collect();
+        on_wall.sort_by(f64::total_cmp);
+        let median_estimate_m = on_wall.get(on_wall.len() / 2).copied().unwrap_or(f64::NAN);
+        let score = score.summary();
+        println!(
+            "{depth_m:7.4}  {median_estimate_m:17.3}  {:6.2}  {:6.3}",
+            score.l1_pct, score.bias_m
+        );
+        rows.push(WallDepth {
+            depth_m,
+            median_estimate_m,
+            score,
+        });
+    }
+    let report = serde_json::json!({
+        "backend": perception.backend().name(),
+        "model": config.perception.model,
+        "seed": args.seed,
+        "albedo": args.albedo,
+        "planes_m": limits.planes_m,
+        "walls": rows,
+    });
+    if let Some(path) = &args.json {
+        std::fs::write(path, format!("{report:#}\n"))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
     if !(args.spacing.is_finite() && args.spacing > 0.0) {
         bail!(
@@ -380,11 +490,7 @@ fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
     }
     let config = runtime_config(&args.runtime)?;
     let (bank, mut renderer) = bank_and_renderer(&config)?;
-    let limits = ScoreLimits {
-        planes_m: bank.manifest.depths_m.clone(),
-        foreground_depth_m: config.planner.foreground_depth_m,
-        caution_sigmas: config.planner.caution_sigmas,
-    };
+    let limits = score_limits(&config, &bank);
     let mut perception = Perception::open(&config, &bank)?;
     let mut frame = renderer.new_frame();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
@@ -654,6 +760,7 @@ fn main() {
         Commands::Flight(args) => run_flights(args),
         Commands::Render(args) => render_frame(args),
         Commands::Accuracy(args) => score_accuracy(args),
+        Commands::WallSweep(args) => sweep_wall(args),
         Commands::Scene {
             preset: name,
             seed,

@@ -1,8 +1,15 @@
 //! Depth accuracy on the flight renderer's frames: a depth backend scored against the
 //! renderer's true depth, on frames that the training generator's bank compositing never
 //! made. That is this simulator's stand-in for the paper's real-world error (8.7 %, 0.174 m).
-//! This module owns where in a scene the frames are taken ([`survey_poses`]) and how their
-//! pixels are scored ([`DepthScore`]); `asternav-sim accuracy` renders and estimates them.
+//! This module owns where in a scene the frames are taken ([`survey_poses`]), the wall
+//! sweep's scenes ([`wall_scene`], [`sweep_depths`]), and how their pixels are scored
+//! ([`DepthScore`]); `asternav-sim accuracy` and `asternav-sim wall-sweep` render and
+//! estimate them.
+//!
+//! The wall sweep is the renderer's benchtop: one fronto-parallel matte wall filling the
+//! view, at depths finer than the bank's planes. The training generator draws surfaces at
+//! the bank's planes only (unless `continuous_depth_prob` is set), so it shows whether a
+//! backend reads the depths between them or snaps to the nearest plane.
 //!
 //! Pixels fall in three classes by their true depth Z:
 //! - inside the bank's depths: a surface the backend was trained for, scored by l1 in metres
@@ -16,7 +23,8 @@ use nalgebra::Vector3;
 use ndarray::{ArrayView2, Zip};
 use serde::Serialize;
 
-use super::scene::{Pose, Scene};
+use super::material::{Material, Texture};
+use super::scene::{Obstacle, Pose, Scene, Volume};
 use crate::error::{Error, Result};
 
 /// The depths and the planner test a score uses.
@@ -274,6 +282,54 @@ pub fn survey_poses(scene: &Scene, spacing_m: f64, clearance_m: f64) -> Vec<Pose
     poses
 }
 
+/// The wall sweep's camera: 1.5 m above the floor of a 6 × 6 m hall, facing +x.
+const WALL_CAMERA: Pose = Pose {
+    position_m: [0.5, 0.0, 1.5],
+    yaw_rad: 0.0,
+};
+
+/// A hall with one matte wall of `albedo`, 5 m wide and 3 m high (wider and higher than the
+/// view at the bank's far plane), whose face is `depth_m` ahead of the start pose, square to
+/// its view.
+pub fn wall_scene(depth_m: f64, albedo: f64) -> Scene {
+    const THICKNESS_M: f64 = 0.2;
+    let [x, y, z] = WALL_CAMERA.position_m;
+    Scene {
+        name: format!("wall at {depth_m:.4} m"),
+        volume: Volume {
+            min_m: [0.0, -3.0, 0.0],
+            max_m: [x + depth_m + THICKNESS_M + 1.0, 3.0, 3.0],
+        },
+        start: WALL_CAMERA,
+        goal_x_m: x + depth_m,
+        ambient_lux: 0.001,
+        obstacles: vec![Obstacle::Box {
+            center_m: [x + depth_m + THICKNESS_M / 2.0, y, z],
+            size_m: [THICKNESS_M, 5.0, 3.0],
+            yaw_rad: 0.0,
+            material: Material {
+                albedo,
+                texture: Texture::Matte,
+            },
+        }],
+    }
+}
+
+/// Depths from `near_m` to `far_m` every `step_m`, both ends included (the last step may be
+/// shorter); empty unless `0 < near_m <= far_m` and `step_m > 0`.
+pub fn sweep_depths(near_m: f64, far_m: f64, step_m: f64) -> Vec<f64> {
+    if !(near_m > 0.0 && near_m <= far_m && step_m > 0.0) {
+        return Vec::new();
+    }
+    // A tolerance of a millionth of a step, so that 0.5 + 32 * 0.0625 counts as 2.5.
+    let steps = ((far_m - near_m) / step_m + 1e-6).floor() as usize;
+    let mut depths: Vec<f64> = (0..=steps).map(|i| near_m + i as f64 * step_m).collect();
+    if far_m - depths[steps] > 1e-6 * step_m {
+        depths.push(far_m);
+    }
+    depths
+}
+
 #[cfg(test)]
 mod tests {
     use ndarray::array;
@@ -352,9 +408,38 @@ mod tests {
     }
 
     #[test]
+    fn the_wall_is_the_asked_depth_ahead_and_square_to_the_view() {
+        let scene = wall_scene(1.125, 0.3);
+        scene.validate().unwrap();
+        let start = Vector3::from(scene.start.position_m);
+        assert!((scene.distance_to_nearest(&start) - 1.125).abs() < 1e-9);
+        // 2.4 m to either side at the far plane (beyond the ±11° view's 0.5 m), the same
+        // 1.125 m: the face is perpendicular to the heading.
+        let aside = start + Vector3::new(0.0, 2.4, 0.0);
+        assert!((scene.distance_to_nearest(&aside) - 1.125).abs() < 1e-9);
+        let Obstacle::Box { material, .. } = &scene.obstacles[0] else {
+            panic!("the wall is a box");
+        };
+        assert_eq!(material.albedo, 0.3);
+    }
+
+    #[test]
+    fn sweep_depths_include_both_ends() {
+        let depths = sweep_depths(0.5, 2.5, 0.0625);
+        assert_eq!(depths.len(), 33);
+        assert_eq!((depths[0], depths[32]), (0.5, 2.5));
+        let uneven = sweep_depths(1.0, 1.5, 0.2);
+        assert_eq!(uneven.len(), 4);
+        assert!(
+            (uneven[2] - 1.4).abs() < 1e-12 && uneven[3] == 1.5,
+            "{uneven:?}"
+        );
+        assert_eq!(sweep_depths(1.0, 1.0, 0.1), [1.0]);
+        assert!(sweep_depths(1.0, 0.5, 0.1).is_empty() && sweep_depths(0.5, 1.0, 0.0).is_empty());
+    }
+
+    #[test]
     fn survey_poses_keep_clear_of_the_pole_and_the_sides() {
-        use crate::sim::material::{Material, Texture};
-        use crate::sim::scene::{Obstacle, Volume};
         let scene = Scene {
             name: "one pole".to_owned(),
             volume: Volume {
