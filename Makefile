@@ -116,9 +116,9 @@ FIG8_EVAL := --bank $(OUT)/banks/coded --count 128 --synth-config configs/synth-
 fig8: install ## the paper's Fig. 8: AsterNet-lite, template matching and the DoG paths on the same frames
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
 	$(BIN)/asternav eval --model $(MODEL) $(FIG8_EVAL) --json $(FIG8)/asternet-lite.json
-	$(BIN)/asternav eval --classic tm $(FIG8_EVAL) --json $(FIG8)/tm.json
-	$(BIN)/asternav eval --classic multiscale $(FIG8_EVAL) --json $(FIG8)/multiscale.json
-	$(BIN)/asternav eval --classic dog $(FIG8_EVAL) --json $(FIG8)/dog.json
+	$(BIN)/asternav eval --classic tm --frames-like $(MODEL) $(FIG8_EVAL) --json $(FIG8)/tm.json
+	$(BIN)/asternav eval --classic multiscale --frames-like $(MODEL) $(FIG8_EVAL) --json $(FIG8)/multiscale.json
+	$(BIN)/asternav eval --classic dog --frames-like $(MODEL) $(FIG8_EVAL) --json $(FIG8)/dog.json
 	$(BIN)/asternav compare $(FIG8)/asternet-lite.json $(FIG8)/tm.json $(FIG8)/multiscale.json \
 		$(FIG8)/dog.json \
 		--markdown $(FIG8)/fig8.md --plot $(FIG8)/fig8.png

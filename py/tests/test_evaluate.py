@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -220,6 +221,7 @@ def fake_model(
     bank: optics.Bank,
     batch: Any,
     image_gain: float = 0.0,
+    synth: Mapping[str, Any] | None = None,
 ) -> Path:
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper
@@ -256,7 +258,7 @@ def fake_model(
         "depth_max_m": "2.5",
         "bank_sha256": bank.sha256,
         "bank_depths_m": json.dumps([float(z) for z in bank.depths_m]),
-        "synth_config": json.dumps(data.synth_config(**SMALL)),
+        "synth_config": json.dumps(data.synth_config(**SMALL, **(synth or {}))),
         "train_seed": "0",
         "validation_seed": "1000003",
         "test_seed": "2000006",
@@ -371,7 +373,9 @@ def test_eval_cli_errors(fake_onnx: Path, saved_bank: Path, capsys: Any) -> None
     assert "asternav: error:" in capsys.readouterr().err
 
 
-def test_classical_template_matching_beats_a_constant_guess(small_bank: optics.Bank) -> None:
+def test_classical_template_matching_beats_a_constant_guess(
+    small_bank: optics.Bank, tmp_path: Path
+) -> None:
     options: dict[str, Any] = {"seed": 5, "count": 3, "benchtop_frames": 1, "batch_size": 3}
     matched = evaluate.evaluate_classic("tm", small_bank, **options)
     m = matched.metrics
@@ -395,6 +399,19 @@ def test_classical_template_matching_beats_a_constant_guess(small_bank: optics.B
     assert m["benchtop"]["mean_l1_pct"] < guess["benchtop"]["mean_l1_pct"]
     with pytest.raises(optics.ConfigError, match="classical method"):
         evaluate.evaluate_classic("sobel", small_bank, seed=5, count=1)
+    # Like a model, the frames are that model's training frames (its noise and its
+    # continuous depths), not the generator's defaults: the configs, so the frames, agree.
+    trained = {"gaussian_sigma": [0.0, 0.0002], "continuous_depth_prob": 0.5}
+    height, width = small_bank.images.shape[1:]
+    model = fake_model(
+        tmp_path / "noisy.onnx", height=height, width=width, bank=small_bank, batch=1, synth=trained
+    )
+    physical = {"random_crop": False, "random_flips": False}
+    like = evaluate.evaluate_classic("tm", small_bank, frames_like=model, **options).metrics
+    same = evaluate.evaluate_model(model, small_bank, synth_overrides=physical, **options).metrics
+    assert like["synth_config"] == same["synth_config"]
+    assert like["synth_config"]["gaussian_sigma"] == [0.0, 0.0002]
+    assert m["synth_config"]["gaussian_sigma"] != [0.0, 0.0002]
     # The two-class DoG paints only the benchtop's two known depths.
     two_class = evaluate.evaluate_classic("dog", small_bank, **options)
     bench = two_class.benchtop_samples

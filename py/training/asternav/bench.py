@@ -84,7 +84,9 @@ def _model(options: BenchOptions, path: Path, bank: optics.Bank) -> dict[str, An
     ).metrics
 
 
-def _classic(options: BenchOptions, method: str, bank: optics.Bank) -> dict[str, Any]:
+def _classic(
+    options: BenchOptions, method: str, bank: optics.Bank, frames_like: Path | None = None
+) -> dict[str, Any]:
     return evaluate.evaluate_classic(
         method,
         bank,
@@ -93,6 +95,7 @@ def _classic(options: BenchOptions, method: str, bank: optics.Bank) -> dict[str,
         synth_overrides=PHYSICAL,
         benchtop_frames=options.benchtop_frames,
         threads=options.threads,
+        frames_like=frames_like,
     ).metrics
 
 
@@ -174,11 +177,12 @@ def fig7(
 def fig8(options: BenchOptions, measure: Measure) -> dict[str, Any]:
     bank = options.bank("coded")
     rows = {}
-    if "coded" in options.models:
-        path = options.models["coded"]
-        rows["asternet"] = measure("Fig. 8 AsterNet", _model, options, path, bank)
+    # With a model, every method sees that model's frames (its training noise and depths).
+    model = options.models.get("coded")
+    if model is not None:
+        rows["asternet"] = measure("Fig. 8 AsterNet", _model, options, model, bank)
     for method in evaluate.CLASSIC_METHODS:
-        rows[method] = measure(f"Fig. 8 {method}", _classic, options, method, bank)
+        rows[method] = measure(f"Fig. 8 {method}", _classic, options, method, bank, model)
     return {
         name: {
             "held_out_l1_m": float(m["l1_m"]),

@@ -194,6 +194,8 @@ def _eval(args: argparse.Namespace) -> int:
     overrides = {} if args.synth_config is None else _synth_config_overrides(args.synth_config)
     if (args.model is None) == (args.classic is None):
         raise optics.ConfigError("give exactly one of --model M.onnx and --classic METHOD")
+    if args.frames_like is not None and args.classic is None:
+        raise optics.ConfigError("--frames-like goes with --classic (a model's own frames)")
     if args.bank is None:
         raise optics.ConfigError("asternav eval needs --bank DIR (the PSF bank to evaluate on)")
     bank = optics.load_bank(args.bank)
@@ -211,7 +213,9 @@ def _eval(args: argparse.Namespace) -> int:
         )
     else:
         seed = evaluate.DEFAULT_TEST_SEED if args.seed is None else args.seed
-        result = evaluate.evaluate_classic(args.classic, bank, seed=seed, **common)
+        result = evaluate.evaluate_classic(
+            args.classic, bank, seed=seed, frames_like=args.frames_like, **common
+        )
     metrics = result.metrics
     if args.json is not None:
         evaluate.write_json(metrics, args.json)
@@ -575,6 +579,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["tm", "multiscale", "dog"],
         default=None,
         help="evaluate a classical method instead of a model (the paper's Fig. 8 comparison)",
+    )
+    evaluator.add_argument(
+        "--frames-like",
+        type=Path,
+        default=None,
+        help="with --classic: draw the frames from the generator config this M.onnx was "
+        "trained with (the same frames as evaluating it with the same seed and overrides)",
     )
     evaluator.add_argument("--bank", type=Path, default=None, help="PSF bank folder (required)")
     evaluator.add_argument(

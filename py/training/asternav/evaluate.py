@@ -43,12 +43,15 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from asternav import data, optics
+
+if TYPE_CHECKING:
+    from asternav.infer import OnnxDepthModel
 
 __all__ = [
     "Accumulator",
@@ -427,6 +430,15 @@ def evaluate(
     return EvalResult(metrics=metrics, samples=samples, benchtop_samples=benchtop_samples)
 
 
+def _training_frames(model: OnnxDepthModel) -> dict[str, Any]:
+    """The generator config a model was trained with (from its metadata; empty, so the
+    defaults, for a model that records none), less its frame size."""
+    if "synth_config" not in model.metadata:
+        return {}
+    trained: dict[str, Any] = model.meta_json("synth_config")
+    return {k: v for k, v in trained.items() if k not in ("width_px", "height_px")}
+
+
 def evaluate_model(
     model_path: str | Path,
     bank: optics.Bank,
@@ -460,8 +472,7 @@ def evaluate_model(
             f"seed {seed} is the model's training seed; held-out data needs another "
             f"(the model's test seed is {meta.get('test_seed')})"
         )
-    trained: dict[str, Any] = model.meta_json("synth_config") if "synth_config" in meta else {}
-    config = dict(trained, **(synth_overrides or {}))
+    config = dict(_training_frames(model), **(synth_overrides or {}))
     config.update(width_px=model.width, height_px=model.height)
     config = data.synth_config("default", **config)
 
@@ -512,18 +523,22 @@ def evaluate_classic(
     benchtop_frames: int = 4,
     threads: int | None = None,
     progress: bool = False,
+    frames_like: str | Path | None = None,
 ) -> EvalResult:
     """:func:`evaluate` of the classical path (``asternav.classic``) on the same frames and
     metrics as a model, for the paper's Fig. 8 comparison.
 
-    Template matching compares a tile with the same place in every bank image, so the frames
-    keep the dots where the projector puts them: ``random_crop`` and ``random_flips`` are
-    off unless ``synth_overrides`` says otherwise (evaluate a model on the same frames with
-    those overrides for a like-for-like comparison). The classical methods give no
-    variance, so ``log_variance`` is that of a uniform error over one plane spacing
-    (sigma = spacing / sqrt(12)); the calibration figures mean little here.
+    The frames come from the generator's defaults, or with ``frames_like`` from the config
+    that model was trained with, so that a model evaluated with the same seed and
+    ``synth_overrides`` is scored on the very same frames. Template matching compares a tile
+    with the same place in every bank image, so the frames keep the dots where the projector
+    puts them: ``random_crop`` and ``random_flips`` are off unless ``synth_overrides`` says
+    otherwise (evaluate a model with those overrides for a like-for-like comparison). The
+    classical methods give no variance, so ``log_variance`` is that of a uniform error over
+    one plane spacing (sigma = spacing / sqrt(12)); the calibration figures mean little here.
     """
     from asternav import classic
+    from asternav.infer import OnnxDepthModel
 
     if method not in CLASSIC_METHODS:
         raise optics.ConfigError(
@@ -571,7 +586,8 @@ def evaluate_classic(
             )
         )
     height, width = bank.images.shape[1:]
-    overrides = {"random_crop": False, "random_flips": False, **(synth_overrides or {})}
+    trained = {} if frames_like is None else _training_frames(OnnxDepthModel(frames_like))
+    overrides = {**trained, "random_crop": False, "random_flips": False, **(synth_overrides or {})}
     config = data.synth_config("default", **overrides, width_px=width, height_px=height)
     result = evaluate(
         held_out,
