@@ -51,6 +51,16 @@ def conditions() -> list[Condition]:
             for lo, hi in bands
         ),
         Condition(
+            "on-planes",
+            "every surface on a bank plane (the paper's generator)",
+            {"continuous_depth_prob": 0.0},
+        ),
+        Condition(
+            "between-planes",
+            "every surface at a depth between two bank planes",
+            {"continuous_depth_prob": 1.0},
+        ),
+        Condition(
             "no-gaussian",
             "no added Gaussian noise (sensor noise kept)",
             {"gaussian_sigma": [0.0, 0.0]},
