@@ -401,6 +401,15 @@ fn score_limits(config: &OnboardConfig, bank: &PsfBank) -> ScoreLimits {
     }
 }
 
+/// Writes a scoring command's JSON report, when asked for one.
+fn write_scores(path: Option<&Path>, report: &serde_json::Value) -> Result<()> {
+    if let Some(path) = path {
+        std::fs::write(path, format!("{report:#}\n"))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 #[derive(Serialize)]
 struct WallDepth {
     depth_m: f64,
@@ -471,11 +480,7 @@ fn sweep_wall(args: &WallSweepArgs) -> Result<()> {
         "planes_m": limits.planes_m,
         "walls": rows,
     });
-    if let Some(path) = &args.json {
-        std::fs::write(path, format!("{report:#}\n"))
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    write_scores(args.json.as_deref(), &report)
 }
 
 fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
@@ -537,11 +542,7 @@ fn score_accuracy(args: &AccuracyArgs) -> Result<()> {
         "scenes": rows,
         "all": all.summary(),
     });
-    if let Some(path) = &args.json {
-        std::fs::write(path, format!("{report:#}\n"))
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    write_scores(args.json.as_deref(), &report)
 }
 
 fn onboard_binary(args: &FlightArgs) -> Result<PathBuf> {
