@@ -62,14 +62,15 @@ def fly(options: SoakOptions, work: Path) -> dict[str, Any]:
         command += ["-c", str(options.config)]
     from tqdm import tqdm
 
-    with tqdm(total=round(seconds), unit="s", disable=not options.progress) as bar:
+    total_s = round(seconds)
+    with tqdm(total=total_s, unit="s", disable=not options.progress) as bar:
         flights = 0
 
         def show(event: dict[str, Any]) -> None:
             nonlocal flights
             flights += 1
             bar.set_postfix_str(f"{flights} flights, last {event['scene']}: {event['outcome']}")
-            bar.update(max(0, min(round(event["wall_s"]), bar.total) - bar.n))
+            bar.update(max(0, min(round(event["wall_s"]), total_s) - bar.n))
 
         return run_simulator(command, record_path, show)
 
