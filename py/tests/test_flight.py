@@ -97,25 +97,12 @@ def test_eval_flight_writes_the_contract_json_and_a_report(tmp_path: Path) -> No
     assert seeds == [5, 6, 5, 6]
 
 
-MAX_LAG_TICKS = 5
-
-
-def aligned_gap(a: list[dict[str, Any]], b: list[dict[str, Any]], axis: int) -> float:
-    """The largest gap between two tracks on ``axis``, at the shift of ``b`` by up to
-    ``MAX_LAG_TICKS`` ticks either way that makes it smallest."""
-    gaps = []
-    for lag in range(-MAX_LAG_TICKS, MAX_LAG_TICKS + 1):
-        pairs = list(zip(a[max(0, -lag) :], b[max(0, lag) :], strict=False))
-        gaps.append(max(abs(p["position_m"][axis] - q["position_m"][axis]) for p, q in pairs))
-    return min(gaps)
-
-
 def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
     scene = wall_scene(tmp_path / "wall.json")
     tracks = {}
     for mode in ("in-process", "sitl"):
         report = tmp_path / mode
-        extra = ["--sitl"] if mode == "sitl" else []
+        extra = ["--sitl", "--pacing", "lockstep"] if mode == "sitl" else []
         started = time.monotonic()
         done = eval_flight(
             "--scene", str(scene), "--runs", "1", "--seed", "3", "--max-time", "8",
@@ -126,18 +113,20 @@ def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
         (record,) = flights(report)
         tracks[mode] = record
     local, sitl = tracks["in-process"], tracks["sitl"]
+    assert json.loads((tmp_path / "sitl" / "flights.json").read_text())["pacing"] == "lockstep"
     assert local["outcome"] == sitl["outcome"], (local["outcome"], sitl["outcome"])
-    # Same frames, same code. Over the real links a setpoint can reach the simulated
-    # autopilot a tick late, or the runtime holds when a frame comes late on a loaded
-    # machine. That shifts the track in time, and during a dodge a shift moves the lateral
-    # position too: one CI run failed at 0.202 m tick by tick, and its tracks are 0.106 m
-    # apart at a shift of 4 ticks. So the tracks are compared at the shift of up to
-    # MAX_LAG_TICKS that aligns them best. The along-course axis still allows a few ticks'
-    # travel more, for holds that stretch the flight.
-    for axis, limit in ((0, 0.5), (1, 0.2), (2, 0.1)):
-        gap = aligned_gap(local["track"], sitl["track"], axis)
+    # Same frames, same code, and in lockstep each tick flies the plan of the frame before
+    # it, stamped in flight time, however loaded the machine. What is left: the runtime's
+    # planner cannot be reset between flights (the warm-up ticks settle it), and ONNX
+    # Runtime runs in another process. On a machine busy training, the tracks were 0.05,
+    # 0.018 and 0.016 m apart; in real time the same flights were 0.37 and 0.40 m apart.
+    for axis, limit in ((0, 0.2), (1, 0.1), (2, 0.05)):
+        gap = max(
+            abs(p["position_m"][axis] - q["position_m"][axis])
+            for p, q in zip(local["track"], sitl["track"], strict=False)
+        )
         assert gap < limit, (axis, gap)
-    assert abs(len(local["track"]) - len(sitl["track"])) <= 20
+    assert abs(len(local["track"]) - len(sitl["track"])) <= 2
 
 
 def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> None:

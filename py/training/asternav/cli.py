@@ -271,6 +271,7 @@ def _eval_flight(args: argparse.Namespace) -> int:
         binary=args.binary,
         progress=not args.quiet,
         faults=args.fault,
+        pacing=args.pacing,
     )
     result = flight.run(options, args.json, args.report)
     for name, scene in result["scenes"].items():
@@ -656,6 +657,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         help="with --sitl, a fault KIND[:PARAM]@START[+DURATION] in every flight; repeatable "
         "(see asternav-sim flight --help)",
+    )
+    flights.add_argument(
+        "--pacing",
+        choices=["real-time", "lockstep"],
+        default=None,
+        help="with --sitl, how the simulator keeps time with the runtime: real-time (default; a "
+        "late plan flies a tick late, as on a drone) or lockstep (each tick waits for the plan "
+        "of the frame before it, so the flights are the in-process mode's at any machine load)",
     )
     flights.add_argument("--backend", choices=["asternet", "dog"], default=None)
     flights.add_argument("--model", type=Path, default=None, help="AsterNet ONNX model")

@@ -76,6 +76,9 @@ class FlightOptions:
     progress: bool = True
     #: ``KIND[:PARAM]@START[+DURATION]`` faults for software-in-the-loop flights.
     faults: Sequence[str] = ()
+    #: How a software-in-the-loop flight keeps time with the runtime: ``real-time`` (the
+    #: simulator's default) or ``lockstep``.
+    pacing: str | None = None
 
 
 def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
@@ -98,6 +101,7 @@ def simulate(options: FlightOptions, work: Path) -> dict[str, Any]:
         ("-c", options.config),
         ("--max-time", options.max_time_s),
         ("--flight-params", options.flight_params),
+        ("--pacing", options.pacing),
     ):
         if value is not None:
             command += [flag, str(value)]

@@ -32,7 +32,7 @@ use asternav_core::sim::faults::Fault;
 use asternav_core::sim::flight::{FlightParams, FlightRecord, Pilot, fly};
 use asternav_core::sim::inprocess::InProcessPilot;
 use asternav_core::sim::render::{RenderOptions, Renderer};
-use asternav_core::sim::sitl::{SitlFlightLog, SitlOptions, SitlPilot, SitlSessionLog};
+use asternav_core::sim::sitl::{Pacing, SitlFlightLog, SitlOptions, SitlPilot, SitlSessionLog};
 use asternav_core::sim::{PRESET_NAMES, Scene, TraversabilityParams, preset, traversability};
 use ndarray::{Array2, ArrayView2};
 use rand::SeedableRng;
@@ -145,6 +145,28 @@ struct FlightArgs {
     /// How often the runtime's resident memory is sampled in --sitl, s.
     #[arg(long, default_value_t = 2.0)]
     monitor_period: f64,
+    /// How --sitl keeps time with the runtime: real-time (a late plan flies a tick late, as
+    /// on a drone) or lockstep (each tick waits up to 1 s for the plan of the frame before
+    /// it, so a loaded machine slows the flight instead of changing it: the flights are the
+    /// in-process mode's).
+    #[arg(long, value_enum, default_value_t = PacingArg::RealTime, requires = "sitl")]
+    pacing: PacingArg,
+}
+
+/// `--pacing`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PacingArg {
+    RealTime,
+    Lockstep,
+}
+
+impl From<PacingArg> for Pacing {
+    fn from(pacing: PacingArg) -> Self {
+        match pacing {
+            PacingArg::RealTime => Self::RealTime,
+            PacingArg::Lockstep => Self::Lockstep,
+        }
+    }
 }
 
 /// The runtime config that flies (or sees one frame), with its overrides.
@@ -260,6 +282,9 @@ struct Flown {
 #[derive(Serialize)]
 struct Report {
     mode: &'static str,
+    /// How a --sitl flight kept time with the runtime (absent in process).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pacing: Option<Pacing>,
     backend: &'static str,
     seed: u64,
     runs_per_scene: u32,
@@ -604,6 +629,7 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
             fault_seed: args.seed,
             peer_program: std::env::current_exe().ok(),
             monitor_period_s: args.monitor_period,
+            pacing: args.pacing.into(),
         };
         Pilots::Sitl(Box::new(SitlPilot::start(
             &config,
@@ -693,6 +719,7 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
     let wall_s = started.elapsed().as_secs_f64();
     let report = Report {
         mode: if args.sitl { "sitl" } else { "in-process" },
+        pacing: args.sitl.then(|| args.pacing.into()),
         backend: match config.perception.backend {
             _ if args.true_depth => "true-depth",
             Backend::Asternet => "asternet",

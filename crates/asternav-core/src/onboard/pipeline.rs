@@ -412,7 +412,10 @@ struct InferenceStage {
 
 impl InferenceStage {
     fn run(mut self) {
-        let mut last_capture: Option<Instant> = None;
+        // The camera's own capture clock (a Zenoh camera's header stamps, else the time of
+        // capture here): the planner steps by the time between frames as they were taken,
+        // not as late as they arrived.
+        let mut last_capture_ns: Option<u64> = None;
         let mut last_depth_feed: Option<Instant> = None;
         while self.running.load(Ordering::Acquire) {
             if !self.frames.update() {
@@ -425,15 +428,10 @@ impl InferenceStage {
             let estimate = self.perception.estimate(&frame.image.view());
             let inferred_at = Instant::now();
             self.inferred.fetch_add(1, Ordering::Relaxed);
-            let dt_s = last_capture.map_or(FIRST_FRAME_STEP_S, |last| {
-                planner_step_s(
-                    stamp
-                        .captured_at
-                        .saturating_duration_since(last)
-                        .as_secs_f32(),
-                )
+            let dt_s = last_capture_ns.map_or(FIRST_FRAME_STEP_S, |last| {
+                planner_step_s(stamp.capture_unix_ns.saturating_sub(last) as f32 * 1e-9)
             });
-            last_capture = Some(stamp.captured_at);
+            last_capture_ns = Some(stamp.capture_unix_ns);
             let (command, failure) = self.perception.plan(estimate, dt_s);
             let planned_at = Instant::now();
             let message = self.plans.input_buffer_mut();

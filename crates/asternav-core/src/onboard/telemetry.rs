@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::qos::{CongestionControl, Priority};
 
@@ -129,7 +129,7 @@ pub struct DepthSnapshot {
 }
 
 /// The `<prefix>/cmd` message: the last setpoint the control loop decided.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct CommandReport {
     /// The frame it was planned from (0: none).
     pub sequence: u64,

@@ -85,7 +85,8 @@ pub struct Stamp {
     pub sequence: u64,
     /// Monotonic capture time, for latencies.
     pub captured_at: Instant,
-    /// Wall-clock capture time, ns since the Unix epoch, for telemetry.
+    /// Wall-clock capture time, ns since the Unix epoch (the camera's own when it stamps its
+    /// frames): for telemetry, and the planner's step between frames.
     pub capture_unix_ns: u64,
 }
 

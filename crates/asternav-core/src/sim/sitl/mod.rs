@@ -9,7 +9,11 @@
 //!   heartbeats and takes the runtime's `SET_POSITION_TARGET_LOCAL_NED` setpoints.
 //!
 //! The runtime runs in real time, so the flight loop does too: [`Pilot::command`] waits until
-//! the tick is due on the wall clock. The runtime is started once and reused for every
+//! the tick is due on the wall clock. How the flight's clock keeps pace with the runtime is
+//! the [`Pacing`]: in real time a plan that comes late is a tick late, as on a drone; in
+//! lockstep each tick also waits (up to [`LOCKSTEP_LIMIT`]) for the setpoint planned from the
+//! previous tick's frame, and the clock stretches instead, so a loaded machine slows the
+//! flight rather than changing it. The runtime is started once and reused for every
 //! flight (restarted after an injected SIGTERM); it is ready when its own `<prefix>/state`
 //! telemetry says the camera is up and setpoints are going out.
 //!
@@ -29,17 +33,17 @@ use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use ndarray::{Array2, ArrayView2, s};
 use serde::Serialize;
 use zenoh::Wait;
 
-use self::peers::{Autopilot, CameraPeer, Flood, Monitor, lock};
+use self::peers::{Autopilot, CameraPeer, Flood, Monitor, RuntimeReports, lock};
 use super::faults::{Fault, FaultKind};
 use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;
+use crate::onboard::camera::unix_now_ns;
 use crate::onboard::config::{CameraSource, OnboardConfig};
 use crate::planner::VelocityCommand;
 use crate::wire::{FrameEncoding, FrameHeader, encode_frame};
@@ -50,6 +54,25 @@ const STOP_LIMIT: Duration = Duration::from_secs(10);
 /// `nan-frames` spoils a block this many pixels square at the centre: a small blemish
 /// that the runtime must catch as surely as a whole frame of NaN.
 const NAN_BLOCK_PX: usize = 8;
+/// Longest lockstep wait for the runtime's plan of a frame: past it, the tick goes on without
+/// the plan, as a real autopilot would (the runtime's fail-safes hold after 0.2–0.3 s).
+pub const LOCKSTEP_LIMIT: Duration = Duration::from_secs(1);
+/// How often a lockstep wait looks for the plan.
+const LOCKSTEP_POLL: Duration = Duration::from_millis(1);
+
+/// How the flight's clock keeps pace with the runtime.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pacing {
+    /// Ticks fall due on the wall clock whatever the runtime does: a late plan flies a tick
+    /// late, and a late tick is caught up. The runtime's own timing is under test.
+    #[default]
+    RealTime,
+    /// Each tick also waits for the plan of the frame before it, and time lost in a tick is
+    /// not caught up: the flight is the in-process mode's, at whatever speed the runtime
+    /// keeps.
+    Lockstep,
+}
 
 /// Where the runtime is, how long it may take to come up, and what goes wrong.
 #[derive(Debug, Clone)]
@@ -69,6 +92,8 @@ pub struct SitlOptions {
     pub peer_program: Option<PathBuf>,
     /// How often the runtime's resident memory is sampled, s.
     pub monitor_period_s: f64,
+    /// How the flight's clock keeps pace with the runtime.
+    pub pacing: Pacing,
 }
 
 /// What became of a setpoint datagram that reached the autopilot's socket.
@@ -105,6 +130,8 @@ pub struct TickEvent {
     pub setpoint_frd_mps: Option<[f32; 3]>,
     /// Wall time since the newest setpoint accepted in this flight, s (`None`: none yet).
     pub setpoint_age_s: Option<f64>,
+    /// In lockstep, how long the tick waited for the runtime's plan of the last frame, s.
+    pub plan_wait_s: f64,
 }
 
 /// When a fault was really in force.
@@ -148,6 +175,8 @@ pub struct SitlFlightLog {
     pub faults: Vec<FaultEvent>,
     /// Frames published to the runtime.
     pub frames_published: u64,
+    /// In lockstep, ticks that went on without their plan after [`LOCKSTEP_LIMIT`].
+    pub plans_missed: u64,
     /// Autopilot heartbeats due in this flight (not rebooting).
     pub heartbeats: u64,
     /// Of those, lost to injected `mavlink-loss`.
@@ -249,6 +278,20 @@ struct FlightState {
     runtime_exit: Option<RuntimeExit>,
     /// The wall-clock instant of flight time 0, and the flight time it was taken at.
     epoch: Option<(Instant, f64)>,
+    /// The Unix time of flight time 0, ns: in lockstep, frames are stamped in flight time.
+    epoch_unix_ns: u64,
+    /// The wall time lockstep has added to the flight's ticks so far.
+    lockstep_lag: Duration,
+    /// In lockstep, the frame whose plan the next tick waits for.
+    awaited: Option<AwaitedPlan>,
+    plans_missed: u64,
+}
+
+/// A frame published in lockstep, and what the runtime must answer to it.
+#[derive(Debug, Clone, Copy)]
+struct AwaitedPlan {
+    capture_time_unix_ns: u64,
+    published_at: Instant,
 }
 
 /// `asternav-onboard` in a child process, flying through Zenoh and MAVLink.
@@ -263,7 +306,7 @@ pub struct SitlPilot {
     autopilot: Autopilot,
     camera: Option<CameraPeer>,
     monitor: Monitor,
-    stats: Arc<Mutex<Vec<StatsSample>>>,
+    reports: RuntimeReports,
     locator: String,
     prefix: String,
     frame_key: String,
@@ -363,14 +406,8 @@ impl SitlPilot {
         let locator = format!("tcp/127.0.0.1:{}", free_tcp_port()?);
         let prefix = format!("asternav-sim/{}", std::process::id());
         let frame_key = format!("{prefix}/camera");
-        let stats = Arc::new(Mutex::new(Vec::new()));
-        let camera = CameraPeer::open(
-            &locator,
-            &frame_key,
-            &format!("{prefix}/stats"),
-            stats.clone(),
-            session_start,
-        )?;
+        let reports = RuntimeReports::default();
+        let camera = CameraPeer::open(&locator, &prefix, &reports, session_start)?;
         let runtime_listener = if needs_runtime_listener {
             Some(format!("tcp/127.0.0.1:{}", free_tcp_port()?))
         } else {
@@ -410,7 +447,7 @@ impl SitlPilot {
             autopilot,
             camera: Some(camera),
             monitor,
-            stats,
+            reports,
             locator,
             prefix,
             frame_key,
@@ -463,7 +500,7 @@ impl SitlPilot {
             if Instant::now() > deadline {
                 return Err(self.failure(&format!("the runtime was not ready after {timeout} s")));
             }
-            self.publish(&blank.view())?;
+            self.publish(&blank.view(), unix_now_ns())?;
             std::thread::sleep(READY_POLL);
         }
     }
@@ -521,6 +558,7 @@ impl SitlPilot {
                 })
                 .collect(),
             frames_published: self.flight.frames_published,
+            plans_missed: self.flight.plans_missed,
             heartbeats: book.heartbeats,
             heartbeats_lost: book.heartbeats_lost,
             flood_messages: self.flight.flood_messages,
@@ -551,7 +589,7 @@ impl SitlPilot {
             runtime_starts: self.runtime_starts,
             ready_session_s: std::mem::take(&mut self.ready_session_s),
             rss: std::mem::take(&mut *lock(&self.monitor.rss)),
-            stats: std::mem::take(&mut *lock(&self.stats)),
+            stats: std::mem::take(&mut *lock(&self.reports.stats)),
             setpoints_accepted: lock(&self.autopilot.book).accepted_total,
             exit_code: status.as_ref().ok().and_then(|s| s.code()),
             final_stats: read_stats(&self.stats_out),
@@ -609,7 +647,25 @@ impl SitlPilot {
             .map_or(0.0, |(instant, t_s)| t_s + seconds_between(instant, at))
     }
 
-    fn publish(&mut self, image: &ArrayView2<'_, f32>) -> Result<(), FlightError> {
+    /// The capture time a frame taken at flight time `t_s` carries: the wall clock in real
+    /// time; in lockstep the flight's own clock, so the runtime's planner steps by exactly
+    /// the flight's ticks however long each one took. Stamps never run ahead of the wall
+    /// clock, so they rise from flight to flight.
+    fn capture_time_unix_ns(&self, t_s: f64) -> u64 {
+        match (self.options.pacing, self.flight.epoch) {
+            (Pacing::Lockstep, Some((_, epoch_t_s))) => {
+                let since_epoch_ns = ((t_s - epoch_t_s).max(0.0) * 1e9).round() as u64;
+                self.flight.epoch_unix_ns + since_epoch_ns
+            }
+            _ => unix_now_ns(),
+        }
+    }
+
+    fn publish(
+        &mut self,
+        image: &ArrayView2<'_, f32>,
+        capture_time_unix_ns: u64,
+    ) -> Result<(), FlightError> {
         let (rows, cols) = image.dim();
         if (rows, cols) != self.size {
             return Err(FlightError::Pilot(format!(
@@ -621,9 +677,6 @@ impl SitlPilot {
             return Ok(());
         };
         self.sequence += 1;
-        let capture_time_unix_ns = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |since| since.as_nanos() as u64);
         let header = FrameHeader {
             width: cols as u16,
             height: rows as u16,
@@ -636,7 +689,44 @@ impl SitlPilot {
             .publisher
             .put(self.encoded.as_slice())
             .wait()
-            .map_err(|e| FlightError::Pilot(format!("publishing a frame: {e}")))
+            .map_err(|e| FlightError::Pilot(format!("publishing a frame: {e}")))?;
+        if self.options.pacing == Pacing::Lockstep && self.flight.epoch.is_some() {
+            self.flight.awaited = Some(AwaitedPlan {
+                capture_time_unix_ns,
+                published_at: Instant::now(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Waits until the runtime has answered `awaited`: its `<prefix>/cmd` report names the
+    /// frame, and the setpoint it says it sent has reached the autopilot (whatever its fate
+    /// there). Returns whether it answered within [`LOCKSTEP_LIMIT`].
+    fn wait_for_plan(&self, awaited: AwaitedPlan) -> bool {
+        let deadline = awaited.published_at + LOCKSTEP_LIMIT;
+        loop {
+            let plan = *lock(&self.reports.newest_plan);
+            if let Some(plan) =
+                plan.filter(|p| p.capture_time_unix_ns == awaited.capture_time_unix_ns)
+            {
+                let sent = [plan.forward_mps, plan.right_mps, plan.down_mps];
+                let arrived = || {
+                    lock(&self.autopilot.book)
+                        .arrivals
+                        .iter()
+                        .rev()
+                        .take_while(|(at, _, _)| *at >= awaited.published_at)
+                        .any(|(_, frd, _)| *frd == sent)
+                };
+                if !plan.sent || arrived() {
+                    return true;
+                }
+            }
+            if Instant::now() >= deadline {
+                return false;
+            }
+            std::thread::sleep(LOCKSTEP_POLL);
+        }
     }
 
     /// What the camera sends now: silence beats spoiled frames, NaN beats constant ones.
@@ -735,9 +825,8 @@ impl SitlPilot {
                 if self.camera.is_none() {
                     self.camera = Some(CameraPeer::open(
                         &self.locator,
-                        &self.frame_key,
-                        &format!("{}/stats", self.prefix),
-                        self.stats.clone(),
+                        &self.prefix,
+                        &self.reports,
                         self.session_start,
                     )?);
                 }
@@ -915,10 +1004,26 @@ impl Pilot for SitlPilot {
             self.autopilot.begin_flight();
         }
         let now = Instant::now();
-        let (epoch, epoch_t_s) = *self.flight.epoch.get_or_insert((now, t_s));
-        let due = epoch + Duration::from_secs_f64((t_s - epoch_t_s).max(0.0));
+        if self.flight.epoch.is_none() {
+            self.flight.epoch = Some((now, t_s));
+            self.flight.epoch_unix_ns = unix_now_ns();
+        }
+        let (epoch, epoch_t_s) = self.flight.epoch.unwrap_or((now, t_s));
+        let due =
+            epoch + Duration::from_secs_f64((t_s - epoch_t_s).max(0.0)) + self.flight.lockstep_lag;
         if let Some(wait) = due.checked_duration_since(now) {
             std::thread::sleep(wait);
+        }
+        let mut plan_wait_s = 0.0;
+        if self.options.pacing == Pacing::Lockstep {
+            if let Some(awaited) = self.flight.awaited.take() {
+                let waiting = Instant::now();
+                if !self.wait_for_plan(awaited) {
+                    self.flight.plans_missed += 1;
+                }
+                plan_wait_s = waiting.elapsed().as_secs_f64();
+            }
+            self.flight.lockstep_lag += Instant::now().saturating_duration_since(due);
         }
         self.update_faults(t_s)?;
         self.poll_termination(Duration::ZERO);
@@ -933,14 +1038,16 @@ impl Pilot for SitlPilot {
             wall_s: self.wall_s(taken),
             setpoint_frd_mps: command.map(|c| [c.forward_mps, c.right_mps, c.down_mps]),
             setpoint_age_s: last_accepted.map(|at| seconds_between(at, taken)),
+            plan_wait_s,
         });
         Ok(command)
     }
 
-    fn observe(&mut self, _t_s: f64, frame: &RenderedFrame) -> Result<(), FlightError> {
+    fn observe(&mut self, t_s: f64, frame: &RenderedFrame) -> Result<(), FlightError> {
+        let capture_time_unix_ns = self.capture_time_unix_ns(t_s);
         match self.camera_effect() {
             CameraEffect::Silent => return Ok(()),
-            CameraEffect::Normal => self.publish(&frame.image.view())?,
+            CameraEffect::Normal => self.publish(&frame.image.view(), capture_time_unix_ns)?,
             effect => {
                 let mut image = std::mem::take(&mut self.scratch);
                 image.assign(&frame.image);
@@ -959,7 +1066,7 @@ impl Pilot for SitlPilot {
                         ])
                         .fill(f32::NAN);
                 }
-                let published = self.publish(&image.view());
+                let published = self.publish(&image.view(), capture_time_unix_ns);
                 self.scratch = image;
                 published?;
             }

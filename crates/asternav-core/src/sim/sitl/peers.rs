@@ -3,7 +3,7 @@
 //! - [`Autopilot`]: an ArduCopter armed in GUIDED on MAVLink over UDP, which heartbeats,
 //!   takes setpoints and suffers the link's faults (loss, reboot);
 //! - [`CameraPeer`]: the Zenoh session the runtime connects to, which publishes the camera's
-//!   frames and collects the runtime's stats;
+//!   frames and collects the runtime's stats and plans ([`RuntimeReports`]);
 //! - [`Flood`]: a second Zenoh peer that floods the camera key with garbage;
 //! - [`Monitor`]: the sampler of the runtime's resident memory.
 
@@ -23,7 +23,7 @@ use zenoh::qos::CongestionControl;
 
 use super::{RssSample, SetpointFate, StatsSample};
 use crate::onboard::mavlink_link::{CopterMode, SETPOINT_FRAME};
-use crate::onboard::telemetry::open_peer_session;
+use crate::onboard::telemetry::{CommandReport, open_peer_session};
 use crate::planner::VelocityCommand;
 use crate::sim::flight::FlightError;
 use crate::wire::{FrameEncoding, FrameHeader, encode_frame};
@@ -206,45 +206,75 @@ impl Autopilot {
     }
 }
 
+/// What a subscriber does with each payload.
+type PayloadSink = Box<dyn Fn(&[u8]) + Send + Sync>;
+
+/// What the camera peer collects from the runtime's telemetry; it outlives a reconnection.
+#[derive(Debug, Clone, Default)]
+pub(super) struct RuntimeReports {
+    /// Every `<prefix>/stats` message.
+    pub(super) stats: Arc<Mutex<Vec<StatsSample>>>,
+    /// The newest `<prefix>/cmd` message: what the runtime decided last, and from which frame.
+    pub(super) newest_plan: Arc<Mutex<Option<CommandReport>>>,
+}
+
 /// The simulator's Zenoh peer: it listens where the runtime connects, publishes the camera's
-/// frames and keeps the runtime's stats.
+/// frames on `<prefix>/camera` and keeps the runtime's reports.
 pub(super) struct CameraPeer {
     pub(super) session: Arc<zenoh::Session>,
     pub(super) publisher: zenoh::pubsub::Publisher<'static>,
-    stats_subscriber: zenoh::pubsub::Subscriber<()>,
+    subscribers: [zenoh::pubsub::Subscriber<()>; 2],
 }
 
 impl CameraPeer {
     pub(super) fn open(
         locator: &str,
-        frame_key: &str,
-        stats_key: &str,
-        stats: Arc<Mutex<Vec<StatsSample>>>,
+        prefix: &str,
+        reports: &RuntimeReports,
         session_start: Instant,
     ) -> Result<Self, FlightError> {
         let session = open_peer_session(&[locator.to_owned()], &[]).map_err(FlightError::Pilot)?;
+        let frame_key = format!("{prefix}/camera");
         let publisher = session
-            .declare_publisher(frame_key.to_owned())
+            .declare_publisher(frame_key.clone())
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(|e| FlightError::Pilot(format!("declaring {frame_key}: {e}")))?;
-        let stats_subscriber = session
-            .declare_subscriber(stats_key.to_owned())
-            .callback(move |sample| {
-                let payload = sample.payload().to_bytes();
-                if let Ok(value) = serde_json::from_slice(&payload) {
-                    lock(&stats).push(StatsSample {
-                        session_s: session_start.elapsed().as_secs_f64(),
-                        stats: value,
-                    });
-                }
-            })
-            .wait()
-            .map_err(|e| FlightError::Pilot(format!("subscribing to {stats_key}: {e}")))?;
+        let subscribe = |topic: &str, keep: PayloadSink| {
+            let key = format!("{prefix}/{topic}");
+            session
+                .declare_subscriber(key.clone())
+                .callback(move |sample| keep(&sample.payload().to_bytes()))
+                .wait()
+                .map_err(|e| FlightError::Pilot(format!("subscribing to {key}: {e}")))
+        };
+        let stats = reports.stats.clone();
+        let newest_plan = reports.newest_plan.clone();
+        let subscribers = [
+            subscribe(
+                "stats",
+                Box::new(move |payload| {
+                    if let Ok(value) = serde_json::from_slice(payload) {
+                        lock(&stats).push(StatsSample {
+                            session_s: session_start.elapsed().as_secs_f64(),
+                            stats: value,
+                        });
+                    }
+                }),
+            )?,
+            subscribe(
+                "cmd",
+                Box::new(move |payload| {
+                    if let Ok(report) = serde_json::from_slice(payload) {
+                        *lock(&newest_plan) = Some(report);
+                    }
+                }),
+            )?,
+        ];
         Ok(Self {
             session,
             publisher,
-            stats_subscriber,
+            subscribers,
         })
     }
 
@@ -253,10 +283,10 @@ impl CameraPeer {
         let Self {
             session,
             publisher,
-            stats_subscriber,
+            subscribers,
         } = self;
         drop(publisher);
-        drop(stats_subscriber);
+        drop(subscribers);
         if let Err(e) = session.close().wait() {
             tracing::warn!("closing the simulator's Zenoh session: {e}");
         }
