@@ -407,7 +407,7 @@ impl SitlPilot {
         let prefix = format!("asternav-sim/{}", std::process::id());
         let frame_key = format!("{prefix}/camera");
         let reports = RuntimeReports::default();
-        let camera = CameraPeer::open(&locator, &prefix, &reports, session_start)?;
+        let camera = CameraPeer::open(&locator, &frame_key, &prefix, &reports, session_start)?;
         let runtime_listener = if needs_runtime_listener {
             Some(format!("tcp/127.0.0.1:{}", free_tcp_port()?))
         } else {
@@ -825,6 +825,7 @@ impl SitlPilot {
                 if self.camera.is_none() {
                     self.camera = Some(CameraPeer::open(
                         &self.locator,
+                        &self.frame_key,
                         &self.prefix,
                         &self.reports,
                         self.session_start,

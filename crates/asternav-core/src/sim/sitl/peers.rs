@@ -219,7 +219,7 @@ pub(super) struct RuntimeReports {
 }
 
 /// The simulator's Zenoh peer: it listens where the runtime connects, publishes the camera's
-/// frames on `<prefix>/camera` and keeps the runtime's reports.
+/// frames on `frame_key` and keeps the runtime's reports from `<prefix>/stats` and `/cmd`.
 pub(super) struct CameraPeer {
     pub(super) session: Arc<zenoh::Session>,
     pub(super) publisher: zenoh::pubsub::Publisher<'static>,
@@ -229,14 +229,14 @@ pub(super) struct CameraPeer {
 impl CameraPeer {
     pub(super) fn open(
         locator: &str,
+        frame_key: &str,
         prefix: &str,
         reports: &RuntimeReports,
         session_start: Instant,
     ) -> Result<Self, FlightError> {
         let session = open_peer_session(&[locator.to_owned()], &[]).map_err(FlightError::Pilot)?;
-        let frame_key = format!("{prefix}/camera");
         let publisher = session
-            .declare_publisher(frame_key.clone())
+            .declare_publisher(frame_key.to_owned())
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(|e| FlightError::Pilot(format!("declaring {frame_key}: {e}")))?;
