@@ -179,6 +179,9 @@ pub struct FlightRecord {
     pub frames: u64,
     /// Ticks at which no new setpoint had arrived.
     pub missed_setpoints: u64,
+    /// Flight time during which the autopilot's fence changed the target velocity, s.
+    #[serde(default)]
+    pub fence_limited_s: f64,
     /// The track, one point per tick.
     pub track: Vec<TrackPoint>,
 }
@@ -206,8 +209,8 @@ pub fn fly(
     scene.validate()?;
     params.validate()?;
     let start = jittered_start(scene, params.start_jitter_m, stream_seed(seed, 3));
-    let mut vehicle =
-        Vehicle::new(params.vehicle, &start, stream_seed(seed, 1)).map_err(FlightError::Params)?;
+    let mut vehicle = Vehicle::new(params.vehicle, &start, &scene.volume, stream_seed(seed, 1))
+        .map_err(FlightError::Params)?;
     let mut sensor_rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, 2));
     let mut frame = renderer.new_frame();
     let period_s = 1.0 / params.rate_hz;
@@ -222,6 +225,7 @@ pub fn fly(
         progress_m: 0.0,
         frames: 0,
         missed_setpoints: 0,
+        fence_limited_s: 0.0,
         track: Vec::new(),
     };
     pilot.begin_flight();
@@ -265,6 +269,7 @@ pub fn fly(
     };
     record.outcome = outcome;
     record.duration_s = vehicle.time_s();
+    record.fence_limited_s = vehicle.fence_limited_s();
     record.end_m = vehicle.position().into();
     record.progress_m = vehicle.position().x - start_x;
     Ok(record)
@@ -447,6 +452,41 @@ mod tests {
         let record = fly(&scene, &mut renderer(), &mut pilot, &params, 0).unwrap();
         assert_eq!(record.outcome, Outcome::Success, "{record:?}");
         assert!(record.end_m[0] >= 9.0);
+    }
+
+    #[test]
+    fn the_fence_turns_a_sidestep_through_the_net_into_a_slide_along_it() {
+        // The same sidestep in the 4 m hall reaches its right net (y = −2) before the goal.
+        let params = FlightParams {
+            max_time_s: 12.0,
+            ..calm()
+        };
+        let mut pilot = scripted(1.0, 0.6, 0.0);
+        let record = fly(&wall_scene(), &mut renderer(), &mut pilot, &params, 0).unwrap();
+        assert_eq!(
+            record.outcome,
+            Outcome::LeftVolume {
+                face: "right side".to_owned()
+            }
+        );
+        assert_eq!(record.fence_limited_s, 0.0);
+        let fenced = FlightParams {
+            vehicle: VehicleParams {
+                fence: true,
+                ..params.vehicle
+            },
+            ..params
+        };
+        let record = fly(&wall_scene(), &mut renderer(), &mut pilot, &fenced, 0).unwrap();
+        assert_eq!(record.outcome, Outcome::Success, "{:?}", record.outcome);
+        let closest = record
+            .track
+            .iter()
+            .map(|point| point.position_m[1])
+            .fold(f64::INFINITY, f64::min);
+        let held_at = -2.0 + fenced.vehicle.fence_margin_m;
+        assert!((closest - held_at).abs() < 0.01, "came to y = {closest}");
+        assert!(record.fence_limited_s > 1.0);
     }
 
     #[test]

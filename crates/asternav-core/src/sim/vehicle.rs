@@ -16,6 +16,14 @@
 //!
 //! The heading stays where the flight starts, as Copter holds it with `WP_YAW_BEHAVIOR = 0`
 //! (deploy/README.md): the planner commands translation only.
+//!
+//! Optionally the autopilot also keeps the vehicle inside a fence along the flight volume's
+//! sides, back and front, as Copter's Simple Avoidance does in GUIDED (`AVOID_ENABLE` with a
+//! polygon fence, `AVOID_BEHAVE` = slide, `AC_Avoid::adjust_velocity_polygon`): the target
+//! velocity's component toward each edge is limited to the speed from which the position
+//! controller still stops `fence_margin_m` short of it, and inside the margin the vehicle
+//! backs away. The autopilot knows only its estimated position, which misses the drift, so
+//! the fence holds the estimate, not the vehicle.
 
 use nalgebra::Vector3;
 use rand::SeedableRng;
@@ -23,7 +31,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::scene::Pose;
+use super::scene::{Pose, Volume};
 use crate::planner::VelocityCommand;
 
 /// How the simulated autopilot flies.
@@ -48,7 +56,25 @@ pub struct VehicleParams {
     pub gust_sd_mps: f64,
     /// Correlation time of the gusts, s.
     pub gust_time_s: f64,
+    /// Whether Simple Avoidance keeps the estimated position inside a fence on the flight
+    /// volume's horizontal faces (indoors, the hall's nets).
+    pub fence: bool,
+    /// How far inside the fence the estimated position is held, m (`FENCE_MARGIN`).
+    pub fence_margin_m: f64,
+    /// Fastest retreat from inside the margin, m/s (`AVOID_BACKUP_SPD`; 0: none).
+    pub fence_backup_mps: f64,
 }
+
+/// Copter's horizontal position gain (`PSC_POSXY_P` default), 1/s: the slope of the stopping
+/// speed close to a fence.
+const POSITION_GAIN_PER_S: f64 = 1.0;
+
+/// The deceleration Simple Avoidance plans its stops with, at most (AC_AVOID_ACCEL_CMSS_MAX,
+/// 1 m/s²).
+const AVOID_MAX_ACCEL_MPS2: f64 = 1.0;
+
+/// Share of that deceleration a retreat from inside the margin uses (AC_Avoid's 0.4).
+const BACKUP_ACCEL_SHARE: f64 = 0.4;
 
 impl Default for VehicleParams {
     fn default() -> Self {
@@ -62,6 +88,9 @@ impl Default for VehicleParams {
             drift_time_s: 4.0,
             gust_sd_mps: 0.08,
             gust_time_s: 0.8,
+            fence: false,
+            fence_margin_m: 0.3,
+            fence_backup_mps: 0.75,
         }
     }
 }
@@ -88,6 +117,8 @@ impl VehicleParams {
         for (name, value) in [
             ("drift_sd_mps", self.drift_sd_mps),
             ("gust_sd_mps", self.gust_sd_mps),
+            ("fence_margin_m", self.fence_margin_m),
+            ("fence_backup_mps", self.fence_backup_mps),
         ] {
             if !(value.is_finite() && value >= 0.0) {
                 return Err(format!(
@@ -112,13 +143,26 @@ pub struct Vehicle {
     gust: Vector3<f64>,
     /// The setpoint in the world frame and when it came.
     setpoint: Option<(Vector3<f64>, f64)>,
+    /// Where the autopilot believes it is: it sees the tracked motion and the gusts, not
+    /// the drift.
+    estimated_position: Vector3<f64>,
+    /// The fence's lower and upper (x, y) corners, if one is enabled.
+    fence: Option<([f64; 2], [f64; 2])>,
+    /// Time during which the fence changed the target velocity, s.
+    fence_limited_s: f64,
     time_s: f64,
     rng: ChaCha8Rng,
 }
 
 impl Vehicle {
-    /// A vehicle hovering at `start`, its disturbances drawn from `seed`.
-    pub fn new(params: VehicleParams, start: &Pose, seed: u64) -> Result<Self, String> {
+    /// A vehicle hovering at `start`, its disturbances drawn from `seed`; its fence, if
+    /// enabled, runs along `volume`'s horizontal faces.
+    pub fn new(
+        params: VehicleParams,
+        start: &Pose,
+        volume: &Volume,
+        seed: u64,
+    ) -> Result<Self, String> {
         params.validate()?;
         let position = Vector3::from(start.position_m);
         if !(position.iter().all(|v| v.is_finite()) && start.yaw_rad.is_finite()) {
@@ -133,6 +177,12 @@ impl Vehicle {
             drift: Vector3::zeros(),
             gust: Vector3::zeros(),
             setpoint: None,
+            estimated_position: position,
+            fence: params.fence.then_some((
+                [volume.min_m[0], volume.min_m[1]],
+                [volume.max_m[0], volume.max_m[1]],
+            )),
+            fence_limited_s: 0.0,
             time_s: 0.0,
             rng: ChaCha8Rng::seed_from_u64(seed),
         })
@@ -159,10 +209,14 @@ impl Vehicle {
     /// Advances the vehicle by `dt_s`.
     pub fn step(&mut self, dt_s: f64) {
         let params = self.params;
-        let target = match self.setpoint {
+        let commanded = match self.setpoint {
             Some((velocity, at)) if self.time_s - at <= params.setpoint_timeout_s => velocity,
             _ => Vector3::zeros(),
         };
+        let target = self.avoid_fence(commanded, dt_s);
+        if target != commanded {
+            self.fence_limited_s += dt_s;
+        }
         let mut wanted = (target - self.tracked) / params.response_time_s;
         limit_horizontal(&mut wanted, params.max_accel_mps2);
         wanted.z = wanted.z.clamp(
@@ -203,7 +257,53 @@ impl Vehicle {
             &mut self.rng,
         );
         self.position += self.velocity() * dt_s;
+        self.estimated_position += (self.tracked + self.gust) * dt_s;
         self.time_s += dt_s;
+    }
+
+    /// `desired` as Simple Avoidance lets it through the fence, judged at the estimated
+    /// position. The fence's edges are axis-aligned, so each edge limits one component.
+    fn avoid_fence(&self, desired: Vector3<f64>, dt_s: f64) -> Vector3<f64> {
+        let Some((low, high)) = self.fence else {
+            return desired;
+        };
+        let at = [self.estimated_position.x, self.estimated_position.y];
+        // A breached fence is the fence failsafe's business, not avoidance's.
+        if !(0..2).all(|axis| low[axis] < at[axis] && at[axis] < high[axis]) {
+            return desired;
+        }
+        let margin = self.params.fence_margin_m;
+        let accel = self.params.max_accel_mps2.min(AVOID_MAX_ACCEL_MPS2);
+        let mut safe = [desired.x, desired.y];
+        let mut backup = [0.0; 2];
+        for axis in 0..2 {
+            // (distance to the edge, the sign of the direction toward it)
+            for (distance, toward) in [(high[axis] - at[axis], 1.0), (at[axis] - low[axis], -1.0)] {
+                if distance < margin {
+                    backup[axis] -= toward
+                        * stopping_speed(BACKUP_ACCEL_SHARE * accel, margin - distance, dt_s);
+                }
+                let allowed = stopping_speed(accel, (distance - margin).max(0.0), dt_s);
+                if safe[axis] * toward > allowed {
+                    safe[axis] = allowed * toward;
+                }
+            }
+        }
+        let backup_speed = backup[0].hypot(backup[1]);
+        let limit = self.params.fence_backup_mps;
+        if backup_speed > 0.0 && limit > 0.0 {
+            let scale = (limit / backup_speed).min(1.0);
+            for (value, back) in safe.iter_mut().zip(backup) {
+                let back = back * scale;
+                // A retreat only ever speeds the vehicle away; it never slows a faster one.
+                if back > 0.0 {
+                    *value = value.max(back);
+                } else if back < 0.0 {
+                    *value = value.min(back);
+                }
+            }
+        }
+        Vector3::new(safe[0], safe[1], desired.z)
     }
 
     /// Where the vehicle is and which way it points.
@@ -228,6 +328,30 @@ impl Vehicle {
     pub fn time_s(&self) -> f64 {
         self.time_s
     }
+
+    /// Where the autopilot believes it is, world frame.
+    pub fn estimated_position(&self) -> Vector3<f64> {
+        self.estimated_position
+    }
+
+    /// Time during which the fence changed the target velocity, s.
+    pub fn fence_limited_s(&self) -> f64 {
+        self.fence_limited_s
+    }
+}
+
+/// The fastest approach from which the position controller still stops within `distance_m`
+/// at `accel_mps2` (Copter's square-root controller, as `AC_Avoid::get_max_speed` uses it):
+/// proportional close in, √(2·a·(d − a/2k²)) beyond a/k², and never more than the distance
+/// in one step.
+fn stopping_speed(accel_mps2: f64, distance_m: f64, dt_s: f64) -> f64 {
+    let linear_m = accel_mps2 / (POSITION_GAIN_PER_S * POSITION_GAIN_PER_S);
+    let speed = if distance_m > linear_m {
+        (2.0 * accel_mps2 * (distance_m - linear_m / 2.0)).sqrt()
+    } else {
+        distance_m * POSITION_GAIN_PER_S
+    };
+    speed.min(distance_m / dt_s)
 }
 
 fn limit_horizontal(vector: &mut Vector3<f64>, limit: f64) {
@@ -273,6 +397,14 @@ mod tests {
         }
     }
 
+    /// A hall 4.5 m wide (as indoors) and long enough never to reach its ends.
+    fn hall() -> Volume {
+        Volume {
+            min_m: [-100.0, -2.25, 0.0],
+            max_m: [100.0, 2.25, 3.65],
+        }
+    }
+
     fn forward(speed: f32) -> VelocityCommand {
         VelocityCommand {
             forward_mps: speed,
@@ -288,6 +420,7 @@ mod tests {
                 yaw_rad: std::f64::consts::FRAC_PI_2,
                 ..start()
             },
+            &hall(),
             0,
         )
         .unwrap();
@@ -312,7 +445,7 @@ mod tests {
         // 0.2 m/s keeps the first-order acceleration (0.57 m/s²) under every limit after the
         // jerk-limited onset (0.11 s), so the velocity then closes e-fold per time constant.
         let params = still();
-        let mut vehicle = Vehicle::new(params, &start(), 0).unwrap();
+        let mut vehicle = Vehicle::new(params, &start(), &hall(), 0).unwrap();
         vehicle.set_velocity(forward(0.2));
         let dt = 0.001;
         let steps = |s: f64| (s / dt).round() as usize;
@@ -330,7 +463,7 @@ mod tests {
 
     #[test]
     fn a_large_step_is_acceleration_limited() {
-        let mut vehicle = Vehicle::new(still(), &start(), 0).unwrap();
+        let mut vehicle = Vehicle::new(still(), &start(), &hall(), 0).unwrap();
         vehicle.set_velocity(forward(10.0));
         let mut previous = 0.0;
         let mut peak: f64 = 0.0;
@@ -347,7 +480,7 @@ mod tests {
 
     #[test]
     fn a_stale_setpoint_stops_the_vehicle() {
-        let mut vehicle = Vehicle::new(still(), &start(), 0).unwrap();
+        let mut vehicle = Vehicle::new(still(), &start(), &hall(), 0).unwrap();
         vehicle.set_velocity(forward(1.0));
         for _ in 0..2900 {
             vehicle.step(0.001);
@@ -362,7 +495,7 @@ mod tests {
 
     #[test]
     fn non_finite_setpoints_are_ignored() {
-        let mut vehicle = Vehicle::new(still(), &start(), 0).unwrap();
+        let mut vehicle = Vehicle::new(still(), &start(), &hall(), 0).unwrap();
         vehicle.set_velocity(forward(1.0));
         vehicle.set_velocity(forward(f32::NAN));
         for _ in 0..2900 {
@@ -378,7 +511,7 @@ mod tests {
             ..VehicleParams::default()
         };
         let run = |seed| {
-            let mut vehicle = Vehicle::new(params, &start(), seed).unwrap();
+            let mut vehicle = Vehicle::new(params, &start(), &hall(), seed).unwrap();
             vehicle.set_velocity(VelocityCommand::HOLD);
             let mut samples = Vec::new();
             for step in 0..200_000 {
@@ -402,11 +535,123 @@ mod tests {
     }
 
     fn vehicle_z_is_untouched_by_drift(params: VehicleParams) -> bool {
-        let mut vehicle = Vehicle::new(params, &start(), 3).unwrap();
+        let mut vehicle = Vehicle::new(params, &start(), &hall(), 3).unwrap();
         for _ in 0..1000 {
             vehicle.step(0.01);
         }
         vehicle.position().z == 1.0
+    }
+
+    #[test]
+    fn stopping_speed_is_proportional_close_in_and_a_square_root_beyond() {
+        // At 1 m/s² and gain 1/s the two laws meet at 1 m.
+        assert!((stopping_speed(1.0, 0.5, 0.005) - 0.5).abs() < 1e-12);
+        assert!((stopping_speed(1.0, 2.0, 0.005) - 3.0f64.sqrt()).abs() < 1e-12);
+        // 0.4 m/s²: linear out to 0.4 m, then √(0.8·(1 − 0.2)) at 1 m.
+        assert!((stopping_speed(0.4, 1.0, 0.005) - 0.8).abs() < 1e-12);
+        // Never more than the distance left in one step (a step longer than 1/k).
+        assert!((stopping_speed(1.0, 0.002, 2.0) - 0.001).abs() < 1e-12);
+        assert_eq!(stopping_speed(1.0, 0.0, 0.005), 0.0);
+    }
+
+    /// Flies `command` for `seconds`, re-sent every 0.1 s, in 5 ms steps; returns the largest
+    /// y reached.
+    fn fly_for(vehicle: &mut Vehicle, command: VelocityCommand, seconds: f64) -> f64 {
+        let mut highest = f64::NEG_INFINITY;
+        for step in 0..(seconds / 0.005).round() as usize {
+            if step % 20 == 0 {
+                vehicle.set_velocity(command);
+            }
+            vehicle.step(0.005);
+            highest = highest.max(vehicle.position().y);
+        }
+        highest
+    }
+
+    #[test]
+    fn the_fence_stops_the_approach_at_its_margin_and_lets_the_vehicle_slide_along_it() {
+        // Forward and left at 0.5 m/s each, toward the left net 2.25 m away.
+        let diagonal = VelocityCommand {
+            forward_mps: 0.5,
+            right_mps: -0.5,
+            down_mps: 0.0,
+        };
+        let mut unfenced = Vehicle::new(still(), &start(), &hall(), 0).unwrap();
+        assert!(fly_for(&mut unfenced, diagonal, 12.0) > 2.25);
+        let params = VehicleParams {
+            fence: true,
+            ..still()
+        };
+        let mut fenced = Vehicle::new(params, &start(), &hall(), 0).unwrap();
+        let highest = fly_for(&mut fenced, diagonal, 12.0);
+        let held_at = 2.25 - params.fence_margin_m;
+        assert!(highest <= held_at + 0.005, "reached y = {highest}");
+        let y = fenced.position().y;
+        assert!((y - held_at).abs() < 0.01, "held at y = {y}");
+        // The component along the net is untouched: the vehicle slides on at 0.5 m/s.
+        let v = fenced.velocity();
+        assert!((v.x - 0.5).abs() < 1e-6 && v.y.abs() < 1e-3, "velocity {v}");
+        assert!(fenced.fence_limited_s() > 5.0);
+        assert_eq!(unfenced.fence_limited_s(), 0.0);
+    }
+
+    #[test]
+    fn inside_the_margin_the_vehicle_backs_out_to_it() {
+        let params = VehicleParams {
+            fence: true,
+            ..still()
+        };
+        let near_net = Pose {
+            position_m: [0.0, 2.15, 1.0],
+            yaw_rad: 0.0,
+        };
+        let mut vehicle = Vehicle::new(params, &near_net, &hall(), 0).unwrap();
+        fly_for(&mut vehicle, VelocityCommand::HOLD, 15.0);
+        let y = vehicle.position().y;
+        assert!(
+            (y - (2.25 - params.fence_margin_m)).abs() < 0.01,
+            "backed out to y = {y}"
+        );
+        // Without a backup speed it stays where it was put.
+        let stay = VehicleParams {
+            fence_backup_mps: 0.0,
+            ..params
+        };
+        let mut vehicle = Vehicle::new(stay, &near_net, &hall(), 0).unwrap();
+        fly_for(&mut vehicle, VelocityCommand::HOLD, 5.0);
+        assert!((vehicle.position().y - 2.15).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_estimate_misses_the_drift_so_the_fence_holds_the_estimate() {
+        let params = VehicleParams {
+            gust_sd_mps: 0.0,
+            fence: true,
+            ..VehicleParams::default()
+        };
+        let mut vehicle = Vehicle::new(params, &start(), &hall(), 11).unwrap();
+        fly_for(&mut vehicle, VelocityCommand::HOLD, 60.0);
+        // Holding still, the autopilot believes it has not moved while the drift carries it.
+        let estimate = vehicle.estimated_position();
+        assert!(
+            (estimate - Vector3::new(0.0, 0.0, 1.0)).norm() < 1e-9,
+            "{estimate}"
+        );
+        let wandered = (vehicle.position() - estimate).norm();
+        assert!(wandered > 0.05, "drifted {wandered} m");
+        // Flying left, it is the estimate that stops at the margin.
+        let left = VelocityCommand {
+            right_mps: -0.5,
+            ..VelocityCommand::HOLD
+        };
+        fly_for(&mut vehicle, left, 15.0);
+        let offset = vehicle.position().y - vehicle.estimated_position().y;
+        let estimate_y = vehicle.estimated_position().y;
+        assert!(
+            (estimate_y - (2.25 - params.fence_margin_m)).abs() < 0.01,
+            "estimate held at {estimate_y}"
+        );
+        assert!(offset.abs() > 0.01, "true minus estimated y {offset}");
     }
 
     #[test]
@@ -415,12 +660,17 @@ mod tests {
             response_time_s: 0.0,
             ..VehicleParams::default()
         };
-        let error = Vehicle::new(params, &start(), 0).unwrap_err();
+        let error = Vehicle::new(params, &start(), &hall(), 0).unwrap_err();
         assert!(error.contains("vehicle.response_time_s"), "{error}");
         let params = VehicleParams {
             gust_sd_mps: f64::NAN,
             ..VehicleParams::default()
         };
         assert!(params.validate().unwrap_err().contains("gust_sd_mps"));
+        let params = VehicleParams {
+            fence_margin_m: -0.1,
+            ..VehicleParams::default()
+        };
+        assert!(params.validate().unwrap_err().contains("fence_margin_m"));
     }
 }
