@@ -105,28 +105,31 @@ def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
         extra = ["--sitl", "--pacing", "lockstep"] if mode == "sitl" else []
         started = time.monotonic()
         done = eval_flight(
-            "--scene", str(scene), "--runs", "1", "--seed", "3", "--max-time", "8",
+            "--scene", str(scene), "--runs", "2", "--seed", "3", "--max-time", "8",
             "--report", str(report), *extra,
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
         assert time.monotonic() - started < SITL_LIMIT_S
-        (record,) = flights(report)
-        tracks[mode] = record
-    local, sitl = tracks["in-process"], tracks["sitl"]
+        tracks[mode] = flights(report)
     assert json.loads((tmp_path / "sitl" / "flights.json").read_text())["pacing"] == "lockstep"
-    assert local["outcome"] == sitl["outcome"], (local["outcome"], sitl["outcome"])
-    # Same frames, same code, and in lockstep each tick flies the plan of the frame before
-    # it, stamped in flight time, however loaded the machine. What is left: the runtime's
-    # planner cannot be reset between flights (the warm-up ticks settle it), and ONNX
-    # Runtime runs in another process. On a machine busy training, the tracks were 0.05,
-    # 0.018 and 0.016 m apart; in real time the same flights were 0.37 and 0.40 m apart.
-    for axis, limit in ((0, 0.2), (1, 0.1), (2, 0.05)):
+    # Before each flight the simulated autopilot left GUIDED and came back, so the runtime
+    # was engaged once at start and once per flight, and each engagement started its planner
+    # afresh, as the in-process pilot does at each flight's start.
+    session = json.loads((tmp_path / "sitl" / "flights.json").read_text())["sitl_session"]
+    assert session["runtime_starts"] == 1
+    assert session["final_stats"]["engagements"] == 1 + 2
+    for local, sitl in zip(tracks["in-process"], tracks["sitl"], strict=True):
+        assert local["outcome"] == sitl["outcome"], (local["outcome"], sitl["outcome"])
+        # Same frames, same code, the same planner steps, and in lockstep each tick flies
+        # the plan of the frame before it, however loaded the machine: the tracks agree to
+        # the last bit, here and over 8 preset flights. A millimetre leaves room for
+        # rounding, and is far below the 0.37 m the same flights part by in real time.
         gap = max(
             abs(p["position_m"][axis] - q["position_m"][axis])
-            for p, q in zip(local["track"], sitl["track"], strict=False)
+            for p, q in zip(local["track"], sitl["track"], strict=True)
+            for axis in range(3)
         )
-        assert gap < limit, (axis, gap)
-    assert abs(len(local["track"]) - len(sitl["track"])) <= 2
+        assert gap < 1e-3, gap
 
 
 def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> None:

@@ -67,7 +67,7 @@ impl Perception {
         self.depth.sigma_m.view()
     }
 
-    /// Forgets the planner's smoothing, as after a fail-safe.
+    /// Forgets the planner's smoothing and memory, as after a fail-safe or a new engagement.
     pub fn reset(&mut self) {
         self.planner.reset();
     }

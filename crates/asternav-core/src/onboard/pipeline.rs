@@ -251,6 +251,7 @@ impl Runtime {
         let started = Instant::now();
         let last_tick_ns = Arc::new(AtomicU64::new(0));
         let inferred = Arc::new(AtomicU64::new(0));
+        let engagements = Arc::new(AtomicU64::new(0));
         let initial_state = StateSnapshot {
             autopilot: link.status(),
             failsafe: Some(Failsafe::CameraLost.name()),
@@ -290,6 +291,7 @@ impl Runtime {
                 running: running.clone(),
                 last_tick_ns: last_tick_ns.clone(),
                 inferred: inferred.clone(),
+                engagements: engagements.clone(),
                 started,
                 rate_hz: config.control.rate_hz,
                 perception_timeout: Duration::from_secs_f64(config.control.perception_timeout_s),
@@ -301,6 +303,7 @@ impl Runtime {
         let inference = {
             let stage = InferenceStage {
                 perception,
+                engagements,
                 frames: frames_out,
                 plans: plans_in,
                 depth_feed,
@@ -400,6 +403,8 @@ fn v4l2_source(device: &Path, _config: &OnboardConfig) -> Result<Box<dyn FrameSo
 
 struct InferenceStage {
     perception: Perception,
+    /// The control stage's count of engagements: a new one resets the planner.
+    engagements: Arc<AtomicU64>,
     frames: triple_buffer::Output<Frame>,
     plans: triple_buffer::Input<PlanMessage>,
     depth_feed: triple_buffer::Input<DepthSnapshot>,
@@ -412,11 +417,11 @@ struct InferenceStage {
 
 impl InferenceStage {
     fn run(mut self) {
-        // The camera's own capture clock (a Zenoh camera's header stamps, else the time of
-        // capture here): the planner steps by the time between frames as they were taken,
-        // not as late as they arrived.
-        let mut last_capture_ns: Option<u64> = None;
+        // The planner steps by the time between frames as they were taken (see
+        // `Stamp::interval_since`), not as late as they arrived.
+        let mut last_stamp: Option<Stamp> = None;
         let mut last_depth_feed: Option<Instant> = None;
+        let mut engagements_seen = 0;
         while self.running.load(Ordering::Acquire) {
             if !self.frames.update() {
                 std::thread::park_timeout(Duration::from_millis(50));
@@ -425,13 +430,23 @@ impl InferenceStage {
             let frame = self.frames.output_buffer();
             let stamp = frame.stamp;
             let started = Instant::now();
+            let engagements = self.engagements.load(Ordering::Acquire);
+            if engagements != engagements_seen {
+                // While nothing flew its commands (disarmed, another mode, the link lost),
+                // the planner's memory was moved by commands nobody flew: a new engagement
+                // starts from what the camera sees now.
+                self.perception.reset();
+                last_stamp = None;
+                engagements_seen = engagements;
+                tracing::info!("autopilot engaged: the planner starts afresh");
+            }
             let estimate = self.perception.estimate(&frame.image.view());
             let inferred_at = Instant::now();
             self.inferred.fetch_add(1, Ordering::Relaxed);
-            let dt_s = last_capture_ns.map_or(FIRST_FRAME_STEP_S, |last| {
-                planner_step_s(stamp.capture_unix_ns.saturating_sub(last) as f32 * 1e-9)
+            let dt_s = last_stamp.map_or(FIRST_FRAME_STEP_S, |last| {
+                planner_step_s(stamp.interval_since(&last))
             });
-            last_capture_ns = Some(stamp.capture_unix_ns);
+            last_stamp = Some(stamp);
             let (command, failure) = self.perception.plan(estimate, dt_s);
             let planned_at = Instant::now();
             let message = self.plans.input_buffer_mut();
@@ -480,6 +495,7 @@ struct ControlStage {
     running: Arc<AtomicBool>,
     last_tick_ns: Arc<AtomicU64>,
     inferred: Arc<AtomicU64>,
+    engagements: Arc<AtomicU64>,
     started: Instant,
     rate_hz: f64,
     perception_timeout: Duration,
@@ -520,6 +536,8 @@ impl ControlStage {
         let mut next_tick = Instant::now() + period;
         let mut last_decision = Instant::now();
         let mut holding: Option<Failsafe> = Some(Failsafe::CameraLost);
+        // Whether the last setpoint went out: its rise is an engagement.
+        let mut sending = false;
         let mut last_stats = Instant::now();
         while self.running.load(Ordering::Acquire) {
             let now = Instant::now();
@@ -557,6 +575,10 @@ impl ControlStage {
                 plan.command
             };
             let sent = self.send(command, failsafe.is_some(), &mut book);
+            if sent && !sending {
+                self.engagements.fetch_add(1, Ordering::AcqRel);
+            }
+            sending = sent;
             if fresh && failsafe.is_none() {
                 let latency_ms = plan.stamp.captured_at.elapsed().as_secs_f32() * 1e3;
                 book.frame_to_setpoint.record(latency_ms);
@@ -644,6 +666,7 @@ impl ControlStage {
             frames_dropped: captured.saturating_sub(inferred),
             control_ticks: book.ticks,
             missed_ticks: book.missed,
+            engagements: self.engagements.load(Ordering::Relaxed),
             rates_hz: Rates {
                 capture: (captured - c0) as f32 / elapsed,
                 inference: (inferred - i0) as f32 / elapsed,
@@ -686,6 +709,7 @@ mod tests {
                 sequence: 5,
                 captured_at,
                 capture_unix_ns: 1,
+                camera_stamped: false,
             },
             failure,
             ..PlanMessage::none()

@@ -121,6 +121,9 @@ pub struct StatsReport {
     pub control_ticks: u64,
     /// Gaps between setpoint decisions longer than 1.5 tick periods.
     pub missed_ticks: u64,
+    /// Times setpoints began to go out (the autopilot heard, armed and in GUIDED after it
+    /// was not), each of which starts the planner afresh.
+    pub engagements: u64,
     /// Rates over the last period.
     pub rates_hz: Rates,
     /// Latencies over the last window.

@@ -86,8 +86,11 @@ pub struct Stamp {
     /// Monotonic capture time, for latencies.
     pub captured_at: Instant,
     /// Wall-clock capture time, ns since the Unix epoch (the camera's own when it stamps its
-    /// frames): for telemetry, and the planner's step between frames.
+    /// frames): for telemetry, and the planner's step between the camera's own stamps.
     pub capture_unix_ns: u64,
+    /// Whether `capture_unix_ns` is the camera's own stamp rather than the wall clock read
+    /// here at capture.
+    pub camera_stamped: bool,
 }
 
 impl Stamp {
@@ -97,7 +100,24 @@ impl Stamp {
             sequence: 0,
             captured_at: Instant::now(),
             capture_unix_ns: 0,
+            camera_stamped: false,
         }
+    }
+
+    /// Seconds between the capture of `earlier` and of this frame: by the camera's own
+    /// stamps when both have them (frames as they were taken, however late they came), else
+    /// by the monotonic clock, which a wall-clock correction cannot step.
+    pub fn interval_since(&self, earlier: &Stamp) -> f32 {
+        // In f64, then rounded once: the step the simulator's in-process pilot takes for the
+        // same two frames, to the last bit.
+        let seconds = if self.camera_stamped && earlier.camera_stamped {
+            self.capture_unix_ns.saturating_sub(earlier.capture_unix_ns) as f64 * 1e-9
+        } else {
+            self.captured_at
+                .saturating_duration_since(earlier.captured_at)
+                .as_secs_f64()
+        };
+        seconds as f32
     }
 }
 
@@ -230,6 +250,7 @@ pub fn run_capture(
                     sequence,
                     captured_at: now,
                     capture_unix_ns: capture_unix_ns.unwrap_or_else(unix_now_ns),
+                    camera_stamped: capture_unix_ns.is_some(),
                 };
                 frames.publish();
                 health.frames.fetch_add(1, Ordering::Relaxed);
@@ -426,5 +447,28 @@ mod tests {
             (2, 99)
         );
         assert!(newest.image.iter().all(|&v| v == 0.5));
+        assert!(newest.stamp.camera_stamped);
+    }
+
+    #[test]
+    fn the_interval_follows_the_camera_stamps_only_when_both_frames_have_them() {
+        let at = Instant::now();
+        let stamp = |offset_ms: u64, unix_ns: u64, camera_stamped: bool| Stamp {
+            sequence: 1,
+            captured_at: at + Duration::from_millis(offset_ms),
+            capture_unix_ns: unix_ns,
+            camera_stamped,
+        };
+        // Arrived 80 ms apart, taken 50 ms apart: the camera's stamps win.
+        let taken = stamp(80, 1_050_000_000, true).interval_since(&stamp(0, 1_000_000_000, true));
+        assert!((taken - 0.05).abs() < 1e-6, "{taken}");
+        // Stamped here, the wall clock stepped back 10 s between the frames (an NTP
+        // correction): the monotonic 50 ms stands.
+        let local =
+            stamp(50, 1_000_000_000, false).interval_since(&stamp(0, 11_000_000_000, false));
+        assert!((local - 0.05).abs() < 1e-6, "{local}");
+        // One of each: the monotonic clock, never a difference of two different clocks.
+        let mixed = stamp(50, 5, true).interval_since(&stamp(0, 1_000_000_000, false));
+        assert!((mixed - 0.05).abs() < 1e-6, "{mixed}");
     }
 }

@@ -15,7 +15,9 @@
 //! previous tick's frame, and the clock stretches instead, so a loaded machine slows the
 //! flight rather than changing it. The runtime is started once and reused for every
 //! flight (restarted after an injected SIGTERM); it is ready when its own `<prefix>/state`
-//! telemetry says the camera is up and setpoints are going out.
+//! telemetry says the camera is up and setpoints are going out. Before each flight the
+//! autopilot leaves GUIDED and comes back, and the runtime starts its planner afresh on that
+//! engagement, as the in-process pilot does at each flight's start.
 //!
 //! Faults ([`super::faults`]) start and end on the flight's ticks, so their timing is good to
 //! one tick; the flight log records when each one really started and ended. The log
@@ -45,6 +47,7 @@ use super::flight::{FlightError, Pilot};
 use super::render::RenderedFrame;
 use crate::onboard::camera::unix_now_ns;
 use crate::onboard::config::{CameraSource, OnboardConfig};
+use crate::onboard::mavlink_link::CopterMode;
 use crate::planner::VelocityCommand;
 use crate::wire::{FrameEncoding, FrameHeader, encode_frame};
 
@@ -59,6 +62,9 @@ const NAN_BLOCK_PX: usize = 8;
 pub const LOCKSTEP_LIMIT: Duration = Duration::from_secs(1);
 /// How often a lockstep wait looks for the plan.
 const LOCKSTEP_POLL: Duration = Duration::from_millis(1);
+
+/// How long the runtime may take to report each half of a re-engagement between flights.
+const REENGAGE_LIMIT: Duration = Duration::from_secs(5);
 
 /// How the flight's clock keeps pace with the runtime.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -516,6 +522,29 @@ impl SitlPilot {
         self.monitor.pid.store(self.child.id(), Ordering::Release);
         self.terminated = false;
         self.wait_ready()
+    }
+
+    /// Takes the autopilot out of GUIDED (to LOITER) and back in before each flight, as a
+    /// pilot would, waiting each time until the runtime's `<prefix>/cmd` shows it saw the
+    /// change. The runtime starts its planner afresh on the new engagement, as the in-process
+    /// pilot does at each flight's start.
+    fn reengage(&mut self) -> Result<(), FlightError> {
+        for (mode, sending) in [(CopterMode::Loiter, false), (CopterMode::Guided, true)] {
+            *lock(&self.reports.newest_plan) = None;
+            self.autopilot.set_mode(mode);
+            let deadline = Instant::now() + REENGAGE_LIMIT;
+            while lock(&self.reports.newest_plan).is_none_or(|plan| plan.sent != sending) {
+                if Instant::now() >= deadline {
+                    return Err(self.failure(&format!(
+                        "the runtime did not report the autopilot's switch to {} within {} s",
+                        mode.name(),
+                        REENGAGE_LIMIT.as_secs()
+                    )));
+                }
+                std::thread::sleep(LOCKSTEP_POLL);
+            }
+        }
+        Ok(())
     }
 
     /// Setpoints the autopilot accepted so far, over the session.
@@ -990,7 +1019,8 @@ fn spawn_runtime(
 }
 
 impl Pilot for SitlPilot {
-    /// The runtime's planner cannot be reset from outside; the warm-up ticks settle it.
+    /// The runtime itself is re-engaged at the flight's first tick ([`Self::reengage`]),
+    /// where an error can be returned.
     fn begin_flight(&mut self) {
         self.reset_flight();
         self.autopilot.begin_flight();
@@ -1000,9 +1030,12 @@ impl Pilot for SitlPilot {
         if let Some(e) = self.deferred.take() {
             return Err(e);
         }
-        if self.flight.epoch.is_none() && self.terminated {
-            self.restart()?;
-            self.autopilot.begin_flight();
+        if self.flight.epoch.is_none() {
+            if self.terminated {
+                self.restart()?;
+                self.autopilot.begin_flight();
+            }
+            self.reengage()?;
         }
         let now = Instant::now();
         if self.flight.epoch.is_none() {

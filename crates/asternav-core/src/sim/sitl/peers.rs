@@ -1,7 +1,8 @@
 //! The peers the software-in-the-loop simulator plays or brings around the runtime, each
 //! on its own threads:
 //! - [`Autopilot`]: an ArduCopter armed in GUIDED on MAVLink over UDP, which heartbeats,
-//!   takes setpoints and suffers the link's faults (loss, reboot);
+//!   takes setpoints, leaves GUIDED and comes back between flights, and suffers the link's
+//!   faults (loss, reboot);
 //! - [`CameraPeer`]: the Zenoh session the runtime connects to, which publishes the camera's
 //!   frames and collects the runtime's stats and plans ([`RuntimeReports`]);
 //! - [`Flood`]: a second Zenoh peer that floods the camera key with garbage;
@@ -79,8 +80,30 @@ pub(super) struct AutopilotBook {
 pub(super) struct Autopilot {
     pub(super) book: Arc<Mutex<AutopilotBook>>,
     pub(super) faults: Arc<LinkFaults>,
+    /// The flight mode its heartbeats announce (ArduCopter's `custom_mode`).
+    mode: Arc<AtomicU32>,
+    connection: Arc<dyn MavConnection<MavMessage> + Sync + Send>,
     running: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
+}
+
+const AUTOPILOT_HEADER: MavHeader = MavHeader {
+    system_id: AUTOPILOT_SYSTEM as u32,
+    component_id: AUTOPILOT_COMPONENT,
+    sequence: 0,
+};
+
+/// An armed quadrotor's HEARTBEAT in `custom_mode`.
+fn heartbeat(custom_mode: u32) -> MavMessage {
+    MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode,
+        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode: apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+        system_status: apm::MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
 }
 
 impl Autopilot {
@@ -96,29 +119,17 @@ impl Autopilot {
             .read_timeout(Duration::from_millis(50))
             .connect::<MavMessage>()
             .map_err(|e| io("connect", e))?;
-        let connection = Arc::new(connection);
+        let connection: Arc<dyn MavConnection<MavMessage> + Sync + Send> = Arc::new(connection);
         let book = Arc::new(Mutex::new(AutopilotBook::default()));
         let faults = Arc::new(LinkFaults::default());
         let running = Arc::new(AtomicBool::new(true));
-        let header = MavHeader {
-            system_id: u32::from(AUTOPILOT_SYSTEM),
-            component_id: AUTOPILOT_COMPONENT,
-            sequence: 0,
-        };
-        let heartbeat = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-            custom_mode: CopterMode::Guided.custom_mode(),
-            mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-            autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-            base_mode: apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                | apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
-            system_status: apm::MavState::MAV_STATE_ACTIVE,
-            mavlink_version: 3,
-        });
+        let mode = Arc::new(AtomicU32::new(CopterMode::Guided.custom_mode()));
         let beat = {
-            let (connection, book, faults, running) = (
+            let (connection, book, faults, mode, running) = (
                 connection.clone(),
                 book.clone(),
                 faults.clone(),
+                mode.clone(),
                 running.clone(),
             );
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -128,7 +139,8 @@ impl Autopilot {
                         let lost = faults.loses(&mut rng);
                         if !lost {
                             // Nothing is sent until the runtime's first datagram names the peer.
-                            let _ = connection.send(&header, &heartbeat);
+                            let beat = heartbeat(mode.load(Ordering::Acquire));
+                            let _ = connection.send(&AUTOPILOT_HEADER, &beat);
                         }
                         let mut book = lock(&book);
                         book.heartbeats += 1;
@@ -139,7 +151,12 @@ impl Autopilot {
             })
         };
         let listen = {
-            let (book, faults, running) = (book.clone(), faults.clone(), running.clone());
+            let (connection, book, faults, running) = (
+                connection.clone(),
+                book.clone(),
+                faults.clone(),
+                running.clone(),
+            );
             let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(1));
             std::thread::spawn(move || {
                 while running.load(Ordering::Acquire) {
@@ -181,6 +198,8 @@ impl Autopilot {
             Self {
                 book,
                 faults,
+                mode,
+                connection,
                 running,
                 threads: vec![beat, listen],
             },
@@ -196,6 +215,15 @@ impl Autopilot {
         book.arrivals.clear();
         book.heartbeats = 0;
         book.heartbeats_lost = 0;
+    }
+
+    /// Switches to `mode` and announces it at once, outside the heartbeat count of the
+    /// flight (a mode change, not a heartbeat due).
+    pub(super) fn set_mode(&self, mode: CopterMode) {
+        self.mode.store(mode.custom_mode(), Ordering::Release);
+        let _ = self
+            .connection
+            .send(&AUTOPILOT_HEADER, &heartbeat(mode.custom_mode()));
     }
 
     pub(super) fn stop(&mut self) {
