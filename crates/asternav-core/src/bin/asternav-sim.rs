@@ -147,8 +147,8 @@ struct FlightArgs {
     monitor_period: f64,
     /// How --sitl keeps time with the runtime: real-time (a late plan flies a tick late, as
     /// on a drone) or lockstep (each tick waits up to 1 s for the plan of the frame before
-    /// it, so a loaded machine slows the flight instead of changing it: the flights are the
-    /// in-process mode's).
+    /// it, and the runtime's staleness limits are raised to 2 s, so a loaded machine slows the
+    /// flight instead of changing it: the flights are the in-process mode's).
     #[arg(long, value_enum, default_value_t = PacingArg::RealTime, requires = "sitl")]
     pacing: PacingArg,
 }

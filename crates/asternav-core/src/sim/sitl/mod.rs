@@ -63,6 +63,11 @@ pub const LOCKSTEP_LIMIT: Duration = Duration::from_secs(1);
 /// How often a lockstep wait looks for the plan.
 const LOCKSTEP_POLL: Duration = Duration::from_millis(1);
 
+/// In lockstep, the least age at which the runtime may call a frame or a plan stale, s: a
+/// tick can take far longer on the wall clock than the 50 ms it stands for (its render plus
+/// up to [`LOCKSTEP_LIMIT`] of waiting), and the runtime judges staleness on the wall clock.
+const LOCKSTEP_STALE_S: f64 = 2.0;
+
 /// How long the runtime may take to report each half of a re-engagement between flights.
 const REENGAGE_LIMIT: Duration = Duration::from_secs(5);
 
@@ -427,6 +432,15 @@ impl SitlPilot {
         runtime.telemetry.prefix.clone_from(&prefix);
         runtime.telemetry.listen = runtime_listener.iter().cloned().collect();
         runtime.telemetry.connect = vec![locator.clone()];
+        if options.pacing == Pacing::Lockstep {
+            // Otherwise a slow tick would make the runtime hold on a plan that is on time in
+            // flight time, which the in-process pilot never does.
+            let control = &mut runtime.control;
+            control.perception_timeout_s = control.perception_timeout_s.max(LOCKSTEP_STALE_S);
+            let camera = &mut runtime.camera;
+            camera.stall_timeout_s = camera.stall_timeout_s.max(LOCKSTEP_STALE_S);
+            camera.reopen_after_s = camera.reopen_after_s.max(camera.stall_timeout_s);
+        }
         runtime.perception.model = absolute(&runtime.perception.model)?;
         if let Some(bank) = &runtime.optics.bank {
             runtime.optics.bank = Some(absolute(bank)?);
