@@ -146,8 +146,8 @@ pub struct Vehicle {
     /// Where the autopilot believes it is: it sees the tracked motion and the gusts, not
     /// the drift.
     estimated_position: Vector3<f64>,
-    /// The fence's lower and upper (x, y) corners, if one is enabled.
-    fence: Option<([f64; 2], [f64; 2])>,
+    /// The volume whose horizontal faces are the fence, if one is enabled.
+    fence: Option<Volume>,
     /// Time during which the fence changed the target velocity, s.
     fence_limited_s: f64,
     time_s: f64,
@@ -178,10 +178,7 @@ impl Vehicle {
             gust: Vector3::zeros(),
             setpoint: None,
             estimated_position: position,
-            fence: params.fence.then_some((
-                [volume.min_m[0], volume.min_m[1]],
-                [volume.max_m[0], volume.max_m[1]],
-            )),
+            fence: params.fence.then_some(*volume),
             fence_limited_s: 0.0,
             time_s: 0.0,
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -264,7 +261,11 @@ impl Vehicle {
     /// `desired` as Simple Avoidance lets it through the fence, judged at the estimated
     /// position. The fence's edges are axis-aligned, so each edge limits one component.
     fn avoid_fence(&self, desired: Vector3<f64>, dt_s: f64) -> Vector3<f64> {
-        let Some((low, high)) = self.fence else {
+        let Some(Volume {
+            min_m: low,
+            max_m: high,
+        }) = self.fence
+        else {
             return desired;
         };
         let at = [self.estimated_position.x, self.estimated_position.y];
