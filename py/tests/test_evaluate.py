@@ -60,16 +60,16 @@ def test_metrics_match_hand_computed_values() -> None:
 
 def test_no_return_pixels_are_scored_by_what_the_planner_would_dodge() -> None:
     # The first pixel is a surface and does not count. Of the three with no return, 2.5 m
-    # +- 0.1 stays beyond Z_F = 1.25 m after the caution (2.4); 1.3 +- 0.1 (1.2) and
-    # 1.0 +- 0.01 do not.
-    depth = frames([1.0, 2.5, 1.3, 1.0])
+    # +- 0.1 stays beyond Z_F = 1.5 m after the caution of two sigmas (2.3); 1.6 +- 0.1
+    # (1.4) and 1.0 +- 0.01 do not.
+    depth = frames([1.0, 2.5, 1.6, 1.0])
     sigma = frames([0.5, 0.1, 0.1, 0.01])
     target = frames([1.0, 0.0, 0.0, 0.0])
     valid = frames([1, 0, 0, 0]).astype(bool)
     m = evaluate.depth_metrics(depth, 2 * np.log(sigma), target, valid, planes_m=[1.0])
     assert m["no_return"]["pixels"] == 3
     assert m["no_return"]["near_fraction"] == pytest.approx(2 / 3)
-    assert m["no_return"]["mean_depth_m"] == pytest.approx((2.5 + 1.3 + 1.0) / 3, rel=1e-6)
+    assert m["no_return"]["mean_depth_m"] == pytest.approx((2.5 + 1.6 + 1.0) / 3, rel=1e-6)
     assert "66.67 % of them read nearer" in evaluate.markdown(
         {**m, "count": 1, "seed": 0, "width_px": 4, "height_px": 1}
     )
@@ -80,7 +80,7 @@ def test_no_return_threshold_is_the_onboard_planner_s() -> None:
 
     planner = tomllib.loads((REPO / "config" / "onboard.toml").read_text())["planner"]
     assert planner["foreground_depth_m"] == evaluate.PLANNER_FOREGROUND_DEPTH_M
-    assert planner["caution_sigmas"] == 1.0
+    assert planner["caution_sigmas"] == evaluate.PLANNER_CAUTION_SIGMAS
 
 
 def test_streaming_equals_one_shot() -> None:

@@ -137,10 +137,14 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
     out, report = tmp_path / "summary.json", tmp_path / "report"
     # No backend runs on true depth, so none is opened: a model that is not there is fine.
     absent_model = tmp_path / "absent.onnx"
+    # In calm air the planner alone decides the flight. With the default drift and gusts,
+    # a gust can carry the vehicle back into the box after it has left the narrow view.
+    calm = tmp_path / "calm.toml"
+    calm.write_text("[vehicle]\ndrift_sd_mps = 0.0\ngust_sd_mps = 0.0\n")
     done = eval_flight(
         "--scene", str(scene), "--runs", "2", "--seed", "3", "--max-time", "20",
-        "--true-depth", "--model", str(absent_model), "--json", str(out),
-        "--report", str(report),
+        "--true-depth", "--model", str(absent_model), "--flight-params", str(calm),
+        "--json", str(out), "--report", str(report),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     summary = json.loads(out.read_text())
@@ -243,7 +247,7 @@ def test_accuracy_scores_the_backend_on_a_grid_through_the_scene(tmp_path: Path)
     assert row["frames"] + row["failed_frames"] == 24
     assert row["frames"] > 0
     assert report["all"]["frames"] == row["frames"]
-    assert (report["foreground_depth_m"], report["caution_sigmas"]) == (1.25, 1.0)
+    assert (report["foreground_depth_m"], report["caution_sigmas"]) == (1.5, 2.0)
     # The shipped model reads a matte box and the hall's floor within a few tens of
     # centimetres, and the open hall beyond them as far: a scoring that compared the wrong
     # planes, or counted nothing, would not.

@@ -181,10 +181,13 @@ pub struct PlannerConfig {
     /// so the dodge angle stays the same at any speed.
     pub forward_speed_mps: f64,
     /// Z_F: obstacles nearer than this along the optical axis are foreground and get
-    /// dodged, m, (0, 20]. The paper uses 0.5–1 m by scene clutter and speed.
+    /// dodged, m, (0, 20]. The paper uses 0.5–1 m by scene clutter and speed. The default
+    /// camera's ±11° view is narrower, and a dodge that starts nearer than 1.5 m leaves too
+    /// little room to clear the paper's 1.2 m boxes (docs/flight.md, "Z_F and caution").
     pub foreground_depth_m: f64,
     /// Depth mode: how many standard deviations a depth is moved nearer before the Z_F test,
-    /// so unsure pixels count as nearer, [0, 10].
+    /// so unsure pixels count as nearer, [0, 10]. AsterNet is least sure of dark and thin
+    /// obstacles, so the caution is what has it dodge them in time.
     pub caution_sigmas: f64,
     /// Depth mode: cautious depths nearer than this count as this near, so one close pixel
     /// cannot outweigh the scene, m, (0, foreground_depth_m].
@@ -238,8 +241,8 @@ impl Default for PlannerConfig {
     fn default() -> Self {
         Self {
             forward_speed_mps: 0.5,
-            foreground_depth_m: 1.25,
-            caution_sigmas: 1.0,
+            foreground_depth_m: 1.5,
+            caution_sigmas: 2.0,
             min_range_m: 0.1,
             repulsive_gain_m2: 20.0,
             free_space_gain: 10.0,

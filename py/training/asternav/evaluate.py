@@ -18,7 +18,8 @@ so tests can pass a hand-made predictor); ``asternav eval`` passes an
   overall RMSE divided by the RMS of sigma.
 - ``no_return``, over the pixels that are *not* valid (no surface in range, so no depth to
   score): ``near_fraction``, the share the onboard planner would dodge, i.e. whose cautious
-  depth Z_pred - sigma is nearer than its default Z_F (:data:`PLANNER_FOREGROUND_DEPTH_M`);
+  depth Z_pred - k sigma (k = :data:`PLANNER_CAUTION_SIGMAS`) is nearer than its default Z_F
+  (:data:`PLANNER_FOREGROUND_DEPTH_M`);
   and their ``mean_depth_m``. The l1 metrics cannot see a model that reads empty space as
   near, and a drone flying it dodges nothing (docs/accuracy.md).
 
@@ -68,9 +69,12 @@ Predict = Callable[[npt.NDArray[np.float32]], tuple[Array, Array]]
 SIGMA_BIN_EDGES_M = tuple(float(x) for x in np.geomspace(1e-3, 8.0, 14))
 """Edges of the calibration bins of predicted sigma, metres (log-spaced, 1 mm to 8 m; the
 first and last bins also take what falls below or above)."""
-PLANNER_FOREGROUND_DEPTH_M = 1.25
-"""The onboard planner's default Z_F (``planner.foreground_depth_m`` in config/onboard.toml,
-with its default caution of one sigma): a cautious depth nearer than this gets dodged."""
+PLANNER_FOREGROUND_DEPTH_M = 1.5
+"""The onboard planner's default Z_F (``planner.foreground_depth_m`` in config/onboard.toml):
+a cautious depth nearer than this gets dodged."""
+PLANNER_CAUTION_SIGMAS = 2.0
+"""The onboard planner's default caution (``planner.caution_sigmas``): a depth is moved this
+many sigmas nearer before the Z_F test."""
 SIGMA = "\N{GREEK SMALL LETTER SIGMA}"
 SAMPLE_FRAMES = 4
 """Frames kept for the report's side-by-side plots."""
@@ -143,7 +147,8 @@ class Accumulator:
         self.bin_sq += np.bincount(bins, error**2, minlength=m)
         empty_depth, empty_sigma = depth_all[~mask], sigma_all[~mask]
         self.no_return_pixels += int(empty_depth.size)
-        self.no_return_near += int((empty_depth - empty_sigma < PLANNER_FOREGROUND_DEPTH_M).sum())
+        cautious = empty_depth - PLANNER_CAUTION_SIGMAS * empty_sigma
+        self.no_return_near += int((cautious < PLANNER_FOREGROUND_DEPTH_M).sum())
         self.no_return_depth_sum += float(empty_depth.sum())
 
     def result(self) -> dict[str, Any]:
@@ -211,6 +216,7 @@ class Accumulator:
                 "near_fraction": mean(float(self.no_return_near), self.no_return_pixels),
                 "mean_depth_m": mean(self.no_return_depth_sum, self.no_return_pixels),
                 "foreground_depth_m": PLANNER_FOREGROUND_DEPTH_M,
+                "caution_sigmas": PLANNER_CAUTION_SIGMAS,
             },
         }
 
@@ -672,14 +678,16 @@ def markdown(metrics: Mapping[str, Any]) -> str:
         )
     no_return = metrics.get("no_return")
     if no_return and no_return["pixels"]:
+        caution = no_return["caution_sigmas"]
         lines += [
             "",
             "## Pixels with no return",
             "",
             f"{no_return['pixels']} pixels have no surface in range. "
             f"{100 * no_return['near_fraction']:.2f} % of them read nearer than the planner's "
-            f"Z_F of {no_return['foreground_depth_m']:.2f} m after its 1{SIGMA} caution "
-            f"(Z - {SIGMA}), so it would dodge them; their mean depth is "
+            f"Z_F of {no_return['foreground_depth_m']:.2f} m after its caution of "
+            f"{caution:g}{SIGMA} (Z - {caution:g}{SIGMA}), so it would dodge them; their mean "
+            "depth is "
             f"{_fmt(no_return['mean_depth_m'], 2)} m.",
         ]
     bench = metrics.get("benchtop")

@@ -60,7 +60,7 @@ pub struct DogParams {
     /// for matte black (0.04) at the calibration depth. At 0.25, such a surface scored as
     /// far and the DoG path flew into the black boxes of the Dark Objects scene
     /// (docs/flight.md). The paper camera's binned read noise (3.5e-5 in linear units) is
-    /// a fifth of ε at Z_F = 1.25 m (0.02 × 0.0083 = 1.7e-4).
+    /// under a third of ε at the default Z_F of 1.5 m (0.02 × 0.0057 = 1.15e-4).
     pub dark_fraction: f64,
 }
 

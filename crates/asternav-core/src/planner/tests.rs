@@ -295,8 +295,8 @@ fn open_and_empty_scenes_converge_to_cruise_straight_ahead() {
 
 #[test]
 fn uncertainty_makes_the_planner_more_cautious() {
-    let depth = Array2::from_elem((48, 64), 1.5);
-    // Z_F = 1.25 m, one sigma of caution: 1.5 − 0.1 is beyond it, 1.5 − 0.5 is not.
+    let depth = Array2::from_elem((48, 64), 2.0);
+    // Z_F = 1.5 m, two sigmas of caution: 2.0 − 2·0.1 is beyond it, 2.0 − 2·0.5 is not.
     let sure = plan_depth(&depth_map(depth.clone(), 0.1));
     assert_eq!(sure.foreground_fraction, 0.0);
     let unsure = plan_depth(&depth_map(depth.clone(), 0.5));
@@ -446,12 +446,12 @@ fn config_errors_name_the_key_and_its_range() {
     assert!(err.to_string().contains("[0, 1), got 1"), "{err}");
     // The brake distance cannot lie beyond the foreground depth that defines foreground.
     let err = PlannerConfig {
-        brake_distance_m: 1.3,
+        brake_distance_m: 1.6,
         ..PlannerConfig::default()
     }
     .validate()
     .unwrap_err();
-    assert!(err.to_string().contains("(0, 1.25], got 1.3"), "{err}");
+    assert!(err.to_string().contains("(0, 1.5], got 1.6"), "{err}");
     assert_eq!(PlannerConfig::default().validate(), Ok(()));
 }
 
