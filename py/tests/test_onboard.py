@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -349,8 +350,11 @@ def test_the_dog_backend_flies_on_the_same_frames(
             assert 0.0 <= setpoint.vx_mps <= FORWARD_SPEED_MPS + 1e-6
             assert abs(setpoint.vy_mps) <= MAX_LATERAL_MPS + 1e-6
         depth = telemetry.latest("depth", 10.0, lambda d: d.sequence > 0)
-        # The DoG paints two depths: Z_F on the foreground, the bank's far plane elsewhere.
-        assert set(np.unique(depth.depth_mm)) <= {0, 1250, 2500}
+        # The DoG paints two depths: Z_F (the config's default) on the foreground, the bank's
+        # far plane elsewhere.
+        planner = tomllib.loads((REPO / "config" / "onboard.toml").read_text())["planner"]
+        z_f_mm = round(1000 * planner["foreground_depth_m"])
+        assert set(np.unique(depth.depth_mm)) <= {0, z_f_mm, 2500}
         code, stderr = loop.stop()
         assert code == 0, stderr
 
