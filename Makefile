@@ -91,7 +91,7 @@ soak: onboard ## SOAK_MINUTES (30) of SITL flight with the runtime in the loop: 
 	ASTERNAV_SIM=$(SIM) nice -n 10 $(BIN)/asternav eval soak --minutes $(SOAK_MINUTES) \
 		--json $(OUT)/soak/soak.json --report $(OUT)/soak/soak.md
 
-model: install ## train, export and evaluate the lite model from scratch (about an hour on 2 cores)
+model: install ## train, export and evaluate the lite model from scratch (about 70 min on 2 cores)
 	@test -f $(OUT)/banks/coded/bank.json || $(BIN)/asternav bank simulate --aperture coded --out $(OUT)/banks/coded
 	@if test -f $(MODEL_RUN)/ckpt.pt; then $(BIN)/asternav train --resume $(MODEL_RUN); \
 	else $(BIN)/asternav train --config configs/asternet-lite.toml --out $(MODEL_RUN) \

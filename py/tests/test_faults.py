@@ -390,7 +390,9 @@ def test_slow_inference_drops_frames_but_setpoints_stay_on_time(
         max_time_s=6.0,
         backend="asternet",
         sections={
-            "perception": {"model": str(model), "require_bank_match": True},
+            # One intra-op thread, as iteration_cost_s measured: with one per core the
+            # MatMul splits and the model can run faster than the frame period.
+            "perception": {"model": str(model), "require_bank_match": True, "threads": 1},
             "control": {"perception_timeout_s": 0.4},
         },
     )
@@ -422,7 +424,7 @@ def test_an_inference_stall_holds_within_200_ms_of_the_last_plan(
         "constant-frames:1@3+0.08",
         max_time_s=7.0,
         backend="asternet",
-        sections={"perception": {"model": str(model)}},
+        sections={"perception": {"model": str(model), "threads": 1}},
     )
     start, _ = run.fault("constant-frames")
     assert_flying(run.between(1.0, start), start - 1.0, "before the stall")
