@@ -58,6 +58,17 @@ def test_defaults_are_the_papers_recipe() -> None:
     assert config.data.train_count == 100_000
 
 
+def test_the_shipped_model_was_trained_on_the_lite_recipe() -> None:
+    # `make model` trains configs/asternet-lite.toml on the default coded bank; the shipped
+    # model's saved config must be exactly what that resolves to, or the command does not
+    # reproduce it.
+    recipe = train.load_config(
+        REPO / "configs" / "asternet-lite.toml", ["data.bank=out/banks/coded"]
+    )
+    shipped = train.load_config(REPO / "models" / "asternet-lite.config.toml")
+    assert train.config_differences(recipe, shipped) == []
+
+
 @pytest.mark.parametrize(
     "name", ["asternet.toml", "asternet-lite.toml", "smoke.toml", "aperture-study.toml"]
 )
