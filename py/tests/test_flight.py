@@ -132,6 +132,13 @@ def test_the_two_modes_agree_on_a_short_seeded_flight(tmp_path: Path) -> None:
         assert gap < 1e-3, gap
 
 
+def calm_air(path: Path, top_level: str = "") -> Path:
+    """A ``--flight-params`` file without the optical-flow drift and the gusts, with any
+    ``top_level`` flight keys before the vehicle's."""
+    path.write_text(f"{top_level}[vehicle]\ndrift_sd_mps = 0.0\ngust_sd_mps = 0.0\n")
+    return path
+
+
 def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> None:
     scene = wall_scene(tmp_path / "wall.json")
     out, report = tmp_path / "summary.json", tmp_path / "report"
@@ -139,8 +146,7 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
     absent_model = tmp_path / "absent.onnx"
     # In calm air the planner alone decides the flight. With the default drift and gusts,
     # a gust can carry the vehicle back into the box after it has left the narrow view.
-    calm = tmp_path / "calm.toml"
-    calm.write_text("[vehicle]\ndrift_sd_mps = 0.0\ngust_sd_mps = 0.0\n")
+    calm = calm_air(tmp_path / "calm.toml")
     done = eval_flight(
         "--scene", str(scene), "--runs", "2", "--seed", "3", "--max-time", "20",
         "--true-depth", "--model", str(absent_model), "--flight-params", str(calm),
@@ -166,8 +172,7 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
 
 def test_flight_parameters_come_from_a_file_and_bad_keys_are_named(tmp_path: Path) -> None:
     scene = wall_scene(tmp_path / "wall.json")
-    calm = tmp_path / "calm.toml"
-    calm.write_text("max_time_s = 3.0\n[vehicle]\ndrift_sd_mps = 0.0\ngust_sd_mps = 0.0\n")
+    calm = calm_air(tmp_path / "calm.toml", "max_time_s = 3.0\n")
     report = tmp_path / "report"
     done = eval_flight(
         "--scene", str(scene), "--runs", "1", "--true-depth", "--flight-params", str(calm),
