@@ -1,7 +1,8 @@
-//! Planner speed per frame at the default 384 × 288 camera, with the obstacle memory on (the
-//! default 3 s) against the baseline with it off (`memory_s = 0`), on the same sequence: a
-//! pole on the left at 1 m and clutter at 1.5–2 m over the right third, flown at cruise, so
-//! the memory holds the points leaving the view. Run with
+//! Planner speed per frame at the default 384 × 288 camera against the baseline with the
+//! obstacle memory and the visual odometry off: the memory on (the default 3 s), then the
+//! odometry too (the default), on the same sequence: a pole on the left at 1 m and clutter
+//! at 1.5–2 m over the right third, flown at cruise, so the memory holds the points leaving
+//! the view and the odometry has edges to align. Run with
 //! `cargo bench -p asternav-core --bench planner`.
 
 #![allow(clippy::expect_used)]
@@ -44,9 +45,14 @@ fn planner_per_frame(c: &mut Criterion) {
     let intrinsics = Intrinsics::from_camera(&Camera::default());
     let frames = frames(&intrinsics);
     let mut group = c.benchmark_group("planner_384x288");
-    for (name, memory_s) in [("memory_off_baseline", 0.0), ("memory_3s", 3.0)] {
+    for (name, memory_s, visual_odometry) in [
+        ("memory_off_baseline", 0.0, false),
+        ("memory_3s", 3.0, false),
+        ("memory_3s_odometry", 3.0, true),
+    ] {
         let config = PlannerConfig {
             memory_s,
+            visual_odometry,
             ..PlannerConfig::default()
         };
         let mut planner = Planner::new(config, intrinsics).expect("default planner");

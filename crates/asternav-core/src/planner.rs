@@ -32,6 +32,12 @@
 //! short of it; from one already nearer it sidesteps away, and between two such obstacles
 //! it stops and centres.
 //!
+//! The vehicle does not move exactly as commanded: the autopilot's drift and the gusts carry
+//! it sideways, out of the narrow strip its view swept. In depth mode the planner measures
+//! that error from its own frames ([`odometry`]), moves its memory by the estimated true
+//! motion, and while flying forward subtracts the lateral error from its command, so the
+//! vehicle holds the track it can see.
+//!
 //! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
 //! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
 //! clamped (keeping its direction), low-pass filtered and rate limited, in that order, so
@@ -43,6 +49,7 @@ use serde::{Deserialize, Serialize};
 use crate::depth::DepthMap;
 use crate::optics::Camera;
 use memory::{MAX_SAMPLES_PER_FRAME, ObstacleMemory, SIDE_LOOKAHEAD_S};
+use odometry::Odometry;
 
 /// Why the planner refused a configuration or an input.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -235,6 +242,14 @@ pub struct PlannerConfig {
     /// the 210 mm drone's radius plus a margin for the dead reckoning. It is also the
     /// height band within which a remembered point counts as beside the vehicle.
     pub side_clearance_m: f64,
+    /// Depth mode: estimate the vehicle's true motion from the frames, move the memory by it
+    /// and cancel the lateral velocity error while flying forward ([`odometry`]). Off, the
+    /// memory moves by the commands and nothing is cancelled.
+    pub visual_odometry: bool,
+    /// Depth mode: points nearer than this are aligned by the visual odometry, m, (0, 20].
+    /// Like `memory_range_m` it must lie below the depth network's far limit, but open space
+    /// read at that limit only weakens an alignment, so it may come closer to it.
+    pub odometry_range_m: f64,
 }
 
 impl Default for PlannerConfig {
@@ -257,6 +272,8 @@ impl Default for PlannerConfig {
             memory_s: 3.0,
             memory_range_m: 2.0,
             side_clearance_m: 0.3,
+            visual_odometry: true,
+            odometry_range_m: 2.4,
         }
     }
 }
@@ -399,6 +416,12 @@ impl PlannerConfig {
                 Closed(0.0),
                 Closed(5.0),
             ),
+            (
+                "odometry_range_m",
+                self.odometry_range_m,
+                Open(0.0),
+                Closed(20.0),
+            ),
         ];
         // NaN fails every comparison, so it is reported like any other out-of-range value.
         for (name, value, low, high) in checks {
@@ -521,6 +544,8 @@ pub struct Planner {
     memory: ObstacleMemory,
     /// Every `memory_step`-th row and column is remembered.
     memory_step: usize,
+    /// The estimated error of the vehicle's motion against the commands.
+    odometry: Odometry,
 }
 
 /// The sampling step of the memory's grid: at most [`MAX_SAMPLES_PER_FRAME`] pixels.
@@ -557,6 +582,7 @@ impl Planner {
             previous_frd: [0.0; 3],
             memory: ObstacleMemory::default(),
             memory_step: memory_step(intrinsics.width_px, intrinsics.height_px),
+            odometry: Odometry::default(),
             config,
             intrinsics,
         })
@@ -577,6 +603,13 @@ impl Planner {
     pub fn reset(&mut self) {
         self.previous_frd = [0.0; 3];
         self.memory.clear();
+        self.odometry.clear();
+    }
+
+    /// The estimated velocity error, true minus modelled (right, forward), m/s: zero unless
+    /// `visual_odometry` is on and depth frames have measured it.
+    pub fn velocity_error_mps(&self) -> [f64; 2] {
+        self.odometry.error_mps()
     }
 
     /// How many obstacle points the planner remembers.
@@ -605,7 +638,8 @@ impl Planner {
             }
             PlannerInput::Foreground(mask) => self.check_size("foreground", mask.dim())?,
         }
-        let lateral_limits_mps = self.recall(input, f64::from(dt_s));
+        let moved_m = self.dead_reckon(input, f64::from(dt_s));
+        let lateral_limits_mps = self.recall(input, moved_m, f64::from(dt_s));
         let mut scene = match input {
             PlannerInput::Depth(map) => self.depth_scene(map),
             PlannerInput::Foreground(mask) => self.foreground_scene(&mask),
@@ -658,16 +692,30 @@ impl Planner {
         (right / config.max_lateral_mps).max(down / config.max_vertical_mps)
     }
 
-    /// Moves the remembered obstacles by the last command over `dt_s`, forgets the expired
-    /// ones and those this frame sees, takes the lateral speed limits from the rest, then
-    /// remembers this frame's near points. Returns the limits (left, right), m/s.
-    fn recall(&mut self, input: PlannerInput<'_>, dt_s: f64) -> (f64, f64) {
+    /// How far the vehicle moved since the last frame (camera frame, m): with
+    /// `visual_odometry`, the modelled response to the last command plus the error the
+    /// frames measure, which this depth frame then updates; without, the last command.
+    fn dead_reckon(&mut self, input: PlannerInput<'_>, dt_s: f64) -> [f64; 3] {
+        let [forward, right, down] = self.previous_frd;
+        if !self.config.visual_odometry {
+            return [right * dt_s, down * dt_s, forward * dt_s];
+        }
+        let moved_m = self.odometry.advance([right, down, forward], dt_s);
+        if let PlannerInput::Depth(map) = input {
+            let near_m = self.config.odometry_range_m;
+            self.odometry.observe(map, &self.intrinsics, near_m, dt_s);
+        }
+        moved_m
+    }
+
+    /// Moves the remembered obstacles by `moved` (camera frame, m) over `dt_s`, forgets the
+    /// expired ones and those this frame sees, takes the lateral speed limits from the rest,
+    /// then remembers this frame's near points. Returns the limits (left, right), m/s.
+    fn recall(&mut self, input: PlannerInput<'_>, moved: [f64; 3], dt_s: f64) -> (f64, f64) {
         let config = &self.config;
         if config.memory_s == 0.0 {
             return (f64::INFINITY, f64::INFINITY);
         }
-        let [forward, right, down] = self.previous_frd;
-        let moved = [right * dt_s, down * dt_s, forward * dt_s];
         let intrinsics = &self.intrinsics;
         self.memory
             .advance(moved, dt_s, config.memory_s, |p| intrinsics.sees(p));
@@ -898,11 +946,21 @@ impl Planner {
     /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre (zero
     /// when braking), plus the dodge scaled down as a whole (keeping its direction) to fit
     /// the lateral and vertical limits, then held to what the remembered obstacles beside
-    /// the vehicle allow (see [`Self::beside_remembered`]).
+    /// the vehicle allow (see [`Self::beside_remembered`]), less the estimated lateral
+    /// velocity error while flying forward.
     fn target(&self, scene: &Scene) -> [f64; 3] {
         let [forward_mps, right_mps, down_mps] = self.view_target(scene);
         let (forward_mps, right_mps) =
             self.beside_remembered(forward_mps, right_mps, scene.lateral_limits_mps);
+        // Braked, the vehicle sweeps no new space ahead, and the drift is what slides it off
+        // the centre of a face that fills the view (docs/flight.md), so only a vehicle
+        // flying forward holds its track.
+        let right_mps = if forward_mps > 0.0 {
+            let max_lateral_mps = self.config.max_lateral_mps;
+            (right_mps - self.odometry.error_mps()[0]).clamp(-max_lateral_mps, max_lateral_mps)
+        } else {
+            right_mps
+        };
         [forward_mps, right_mps, down_mps]
     }
 
@@ -980,6 +1038,7 @@ impl Planner {
 }
 
 pub mod memory;
+pub mod odometry;
 #[cfg(test)]
 mod properties;
 #[cfg(test)]

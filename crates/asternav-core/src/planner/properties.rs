@@ -38,6 +38,8 @@ prop_compose! {
         memory_s in prop_oneof![Just(0.0), closed(0.0, 30.0)],
         memory_range_m in open_closed(0.0, 20.0),
         side_clearance_m in closed(0.0, 5.0),
+        visual_odometry in any::<bool>(),
+        odometry_range_m in open_closed(0.0, 20.0),
     ) -> PlannerConfig {
         PlannerConfig {
             forward_speed_mps,
@@ -57,6 +59,8 @@ prop_compose! {
             memory_s,
             memory_range_m,
             side_clearance_m,
+            visual_odometry,
+            odometry_range_m,
         }
     }
 }
@@ -214,9 +218,10 @@ impl Side {
 }
 
 /// A planner for the one-sided properties: a centred camera of `width × height` px and focal
-/// length `focal_px`, with the obstacle memory off (a remembered obstacle inside the side
-/// clearance rightly sends the vehicle away from it, whatever the view holds; its own tests
-/// cover that). Returns the config it runs.
+/// length `focal_px`, with the obstacle memory and the visual odometry off: a remembered
+/// obstacle inside the side clearance rightly sends the vehicle away from it, and the course
+/// hold rightly steers against a measured motion error, whatever the view holds (their own
+/// tests cover both). Returns the config it runs.
 fn one_sided_planner(
     config: &PlannerConfig,
     width: usize,
@@ -233,6 +238,7 @@ fn one_sided_planner(
     };
     let config = PlannerConfig {
         memory_s: 0.0,
+        visual_odometry: false,
         ..config.clone()
     };
     let planner = Planner::new(config.clone(), intrinsics).unwrap();

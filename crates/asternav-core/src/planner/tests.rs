@@ -739,6 +739,7 @@ fn pass_an_obstacle_on_the_right(memory_s: f64, last: &Array2<f32>) -> Plan {
         smoothing_time_s: 0.0,
         max_accel_mps2: 100.0,
         memory_s,
+        visual_odometry: false,
         ..PlannerConfig::default()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
@@ -825,6 +826,7 @@ fn after_passing(patch: &Array2<f32>) -> Plan {
         max_accel_mps2: 100.0,
         foreground_depth_m: 0.8,
         forward_speed_mps: 1.0,
+        visual_odometry: false,
         ..PlannerConfig::default()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();

@@ -14,6 +14,12 @@
 //! - **gusts**: the residual velocity error wind gusts leave before the controller rejects
 //!   them, faster and in all three axes (weaker vertically).
 //!
+//! Copter's GUIDED velocity control also holds position: it integrates the velocity target
+//! into a position target and corrects the estimated position's error at `PSC_POSXY_P`
+//! (`ModeGuided::velaccel_control_run`, unless `GUID_OPTIONS` sets "do not stabilize
+//! position XY"). So the offset a gust leaves, which the estimator sees, is pulled back,
+//! while the drift, which it does not see, stays.
+//!
 //! The heading stays where the flight starts, as Copter holds it with `WP_YAW_BEHAVIOR = 0`
 //! (deploy/README.md): the planner commands translation only.
 //!
@@ -56,6 +62,9 @@ pub struct VehicleParams {
     pub gust_sd_mps: f64,
     /// Correlation time of the gusts, s.
     pub gust_time_s: f64,
+    /// Whether the autopilot holds the position its velocity targets integrate to, pulling
+    /// back the offset the gusts leave (Copter's default; `GUID_OPTIONS` bit 2 turns it off).
+    pub hold_position: bool,
     /// Whether Simple Avoidance keeps the estimated position inside a fence on the flight
     /// volume's horizontal faces (indoors, the hall's nets).
     pub fence: bool,
@@ -66,7 +75,8 @@ pub struct VehicleParams {
 }
 
 /// Copter's horizontal position gain (`PSC_POSXY_P` default), 1/s: the slope of the stopping
-/// speed close to a fence.
+/// speed close to a fence, and the rate at which the position loop pulls back a gust's
+/// offset (`PSC_POSZ_P` has the same default, so it serves the vertical too).
 const POSITION_GAIN_PER_S: f64 = 1.0;
 
 /// The deceleration Simple Avoidance plans its stops with, at most (AC_AVOID_ACCEL_CMSS_MAX,
@@ -88,6 +98,7 @@ impl Default for VehicleParams {
             drift_time_s: 4.0,
             gust_sd_mps: 0.08,
             gust_time_s: 0.8,
+            hold_position: true,
             fence: false,
             fence_margin_m: 0.3,
             fence_backup_mps: 0.75,
@@ -141,6 +152,9 @@ pub struct Vehicle {
     accel: Vector3<f64>,
     drift: Vector3<f64>,
     gust: Vector3<f64>,
+    /// How far the gusts have carried the vehicle off the path its velocity targets trace,
+    /// as the estimator sees it; the position loop pulls it back.
+    gust_offset: Vector3<f64>,
     /// The setpoint in the world frame and when it came.
     setpoint: Option<(Vector3<f64>, f64)>,
     /// Where the autopilot believes it is: it sees the tracked motion and the gusts, not
@@ -176,6 +190,7 @@ impl Vehicle {
             accel: Vector3::zeros(),
             drift: Vector3::zeros(),
             gust: Vector3::zeros(),
+            gust_offset: Vector3::zeros(),
             setpoint: None,
             estimated_position: position,
             fence: params.fence.then_some(*volume),
@@ -253,8 +268,10 @@ impl Vehicle {
             dt_s,
             &mut self.rng,
         );
+        let seen = self.seen_velocity();
+        self.gust_offset += (seen - self.tracked) * dt_s;
         self.position += self.velocity() * dt_s;
-        self.estimated_position += (self.tracked + self.gust) * dt_s;
+        self.estimated_position += seen * dt_s;
         self.time_s += dt_s;
     }
 
@@ -320,9 +337,20 @@ impl Vehicle {
         self.position
     }
 
-    /// True velocity over the ground, world frame: tracked plus drift plus gust.
+    /// True velocity over the ground, world frame: what the estimator sees plus the drift.
     pub fn velocity(&self) -> Vector3<f64> {
-        self.tracked + self.drift + self.gust
+        self.seen_velocity() + self.drift
+    }
+
+    /// The velocity the estimator sees: the tracked one, the gust, and the position loop's
+    /// pull back against the gusts' offset.
+    fn seen_velocity(&self) -> Vector3<f64> {
+        let gain = if self.params.hold_position {
+            POSITION_GAIN_PER_S
+        } else {
+            0.0
+        };
+        self.tracked + self.gust - self.gust_offset * gain
     }
 
     /// Seconds since the start.
@@ -533,6 +561,45 @@ mod tests {
         // 2000 s is 500 correlation times: the sample deviation is within ~7 % of 0.05.
         assert!((sd - 0.05).abs() < 0.008, "drift sd {sd}");
         assert!(vehicle_z_is_untouched_by_drift(params));
+    }
+
+    #[test]
+    fn the_position_loop_pulls_back_what_the_gusts_push_but_not_the_drift() {
+        // Hovering for 200 s in gusts alone: the offset a gust leaves is an integral of
+        // the gust passed through the loop's first-order pull, with variance
+        // σ²τ / (k (1 + kτ)) = 0.08² · 0.8 / 1.8 for k = 1/s, an sd of 5.3 cm. Without the
+        // pull it is a random walk, whose sd after t is σ √(2τt) = 1.4 m at 200 s.
+        let hover_offsets = |hold_position: bool, drift_sd_mps: f64| {
+            let params = VehicleParams {
+                drift_sd_mps,
+                hold_position,
+                ..VehicleParams::default()
+            };
+            let mut vehicle = Vehicle::new(params, &start(), &hall(), 11).unwrap();
+            let (mut squares, mut estimate_squares, mut largest) = (0.0, 0.0, 0.0f64);
+            let steps = 20_000;
+            for step in 0..steps {
+                if step % 20 == 0 {
+                    vehicle.set_velocity(VelocityCommand::HOLD);
+                }
+                vehicle.step(0.01);
+                let offset = (vehicle.position() - Vector3::from(start().position_m)).xy();
+                let seen = (vehicle.estimated_position() - Vector3::from(start().position_m)).xy();
+                squares += offset.norm_squared();
+                estimate_squares += seen.norm_squared();
+                largest = largest.max(offset.norm());
+            }
+            let rms = |sum: f64| (sum / steps as f64 / 2.0).sqrt();
+            (rms(squares), rms(estimate_squares), largest)
+        };
+        let (held, _, largest) = hover_offsets(true, 0.0);
+        assert!((0.03..0.08).contains(&held), "rms per axis {held}");
+        assert!(largest < 0.3, "largest offset {largest}");
+        let (free, _, _) = hover_offsets(false, 0.0);
+        assert!(free > 0.3, "rms per axis without the hold {free}");
+        // The drift carries the vehicle away while its estimate stays held.
+        let (drifting, seen, _) = hover_offsets(true, 0.05);
+        assert!(drifting > 0.3 && seen < 0.08, "{drifting} {seen}");
     }
 
     fn vehicle_z_is_untouched_by_drift(params: VehicleParams) -> bool {
