@@ -589,7 +589,7 @@ mod tests {
                 estimate_squares += seen.norm_squared();
                 largest = largest.max(offset.norm());
             }
-            let rms = |sum: f64| (sum / steps as f64 / 2.0).sqrt();
+            let rms = |sum: f64| (sum / f64::from(steps) / 2.0).sqrt();
             (rms(squares), rms(estimate_squares), largest)
         };
         let (held, _, largest) = hover_offsets(true, 0.0);
