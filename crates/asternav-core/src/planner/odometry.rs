@@ -62,8 +62,12 @@ pub const MIN_EVIDENCE_POINTS: f64 = 8.0;
 const EVIDENCE_SHIFT_M: f64 = 0.01;
 
 /// Coarse and fine steps of the shift search, m.
-const COARSE_STEP_M: f64 = 0.01;
-const FINE_STEP_M: f64 = 0.001;
+const COARSE_STEP_M: f64 = 0.02;
+const FINE_STEP_M: f64 = 0.002;
+
+/// The coarse search reads every this many points: a 2 cm grid needs no more, and it keeps
+/// the odometry within the loop's 2 ms overhead budget.
+const COARSE_POINT_STRIDE: usize = 4;
 
 /// Rows and columns of the grid of points a frame keeps, at most: dense across, since the
 /// lateral shift is read off vertical edges, sparse down.
@@ -272,9 +276,9 @@ fn align(
     let points: Vec<&KeyPoint> = keyframe.points.iter().filter(stays_in_view).collect();
     // Edges fix the lateral shift; depths off the edges fix the forward one. Both costs
     // come from one pass over the points: (lateral over all, forward over the interior).
-    let costs = |right_m: f64, forward_m: f64| -> [f64; 2] {
+    let costs_over = |points: &[&KeyPoint], right_m: f64, forward_m: f64| -> [f64; 2] {
         let (mut lateral, mut forward) = (0.0, 0.0);
-        for point in &points {
+        for point in points {
             let [x, y, z] = point.position_m;
             let seen_at = [x - moved_x - right_m, y - moved_y, z - moved_z - forward_m];
             let cost = depth_at(seen_at).flatten().map_or(1.0, |depth_m| {
@@ -288,16 +292,23 @@ fn align(
         }
         [lateral, forward]
     };
+    let costs = |right_m, forward_m| costs_over(&points, right_m, forward_m);
+    let sparse: Vec<&KeyPoint> = points
+        .iter()
+        .copied()
+        .step_by(COARSE_POINT_STRIDE)
+        .collect();
     let lateral_cost = |right_m, forward_m| costs(right_m, forward_m)[0];
     let forward_cost = |right_m, forward_m| costs(right_m, forward_m)[1];
     // A forward error moves off-centre points sideways in the image as the frame expands,
-    // so the two shifts are searched together on a coarse grid, then refined in turn.
+    // so the two shifts are searched together on a coarse grid (over a sample of the points),
+    // then refined in turn over all of them.
     let steps = (limit_m / COARSE_STEP_M).floor() as i64;
     let shifts = || (-steps..=steps).map(|i| i as f64 * COARSE_STEP_M);
     let (mut right, mut forward, mut best) = (0.0, 0.0, f64::INFINITY);
     for right_m in shifts() {
         for forward_m in shifts() {
-            let [lateral, forward_only] = costs(right_m, forward_m);
+            let [lateral, forward_only] = costs_over(&sparse, right_m, forward_m);
             let cost = lateral + forward_only;
             if cost < best {
                 (right, forward, best) = (right_m, forward_m, cost);
