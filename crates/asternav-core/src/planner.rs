@@ -48,7 +48,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthMap;
 use crate::optics::Camera;
-use memory::{MAX_SAMPLES_PER_FRAME, ObstacleMemory, SIDE_LOOKAHEAD_S};
+use memory::{ObstacleMemory, SIDE_LOOKAHEAD_S, SampleGrid};
 use odometry::Odometry;
 
 /// Why the planner refused a configuration or an input.
@@ -140,16 +140,15 @@ impl Intrinsics {
         ]
     }
 
-    /// Whether a point in the camera frame projects into the image (in front of the camera,
-    /// within the pixel grid's outer edges).
-    pub fn sees(&self, [x, y, z]: [f64; 3]) -> bool {
-        if z <= 0.0 {
-            return false;
-        }
-        let column = self.cx_px + self.fx_px * x / z;
-        let row = self.cy_px + self.fy_px * y / z;
-        (-0.5..self.width_px as f64 - 0.5).contains(&column)
-            && (-0.5..self.height_px as f64 - 0.5).contains(&row)
+    /// The image position (column, row), in pixels, of a point in the camera frame
+    /// (metres) in front of the camera.
+    pub fn project(&self, [x, y, z]: [f64; 3]) -> Option<[f64; 2]> {
+        (z > 0.0).then(|| {
+            [
+                self.cx_px + self.fx_px * x / z,
+                self.cy_px + self.fy_px * y / z,
+            ]
+        })
     }
 
     /// Checks for positive focal lengths and a non-empty, finite image.
@@ -542,16 +541,10 @@ pub struct Planner {
     previous_frd: [f64; 3],
     /// Obstacles seen in recent frames, in the newest frame's camera frame.
     memory: ObstacleMemory,
-    /// Every `memory_step`-th row and column is remembered.
-    memory_step: usize,
+    /// The pixels of each frame the memory remembers.
+    memory_grid: SampleGrid,
     /// The estimated error of the vehicle's motion against the commands.
     odometry: Odometry,
-}
-
-/// The sampling step of the memory's grid: at most [`MAX_SAMPLES_PER_FRAME`] pixels.
-fn memory_step(width_px: usize, height_px: usize) -> usize {
-    let pixels = (width_px * height_px) as f64;
-    ((pixels / MAX_SAMPLES_PER_FRAME as f64).sqrt().ceil() as usize).max(1)
 }
 
 /// The centred `fraction` of `0..len`, at least one element.
@@ -581,7 +574,7 @@ impl Planner {
             stack: Vec::new(),
             previous_frd: [0.0; 3],
             memory: ObstacleMemory::default(),
-            memory_step: memory_step(intrinsics.width_px, intrinsics.height_px),
+            memory_grid: SampleGrid::new(intrinsics.width_px, intrinsics.height_px),
             odometry: Odometry::default(),
             config,
             intrinsics,
@@ -709,38 +702,40 @@ impl Planner {
     }
 
     /// Moves the remembered obstacles by `moved` (camera frame, m) over `dt_s`, forgets the
-    /// expired ones and those this frame sees, takes the lateral speed limits from the rest,
-    /// then remembers this frame's near points. Returns the limits (left, right), m/s.
+    /// expired ones and those this frame's samples replace, takes the lateral speed limits
+    /// from the rest, then remembers this frame's near points. Returns the limits (left,
+    /// right), m/s.
     fn recall(&mut self, input: PlannerInput<'_>, moved: [f64; 3], dt_s: f64) -> (f64, f64) {
         let config = &self.config;
         if config.memory_s == 0.0 {
             return (f64::INFINITY, f64::INFINITY);
         }
-        let intrinsics = &self.intrinsics;
-        self.memory
-            .advance(moved, dt_s, config.memory_s, |p| intrinsics.sees(p));
-        let ahead_m = config.forward_speed_mps * SIDE_LOOKAHEAD_S;
+        let (intrinsics, grid) = (&self.intrinsics, &self.memory_grid);
+        self.memory.advance(moved, dt_s, config.memory_s, |point| {
+            intrinsics
+                .project(point)
+                .is_some_and(|pixel| grid.spans(pixel))
+        });
+        // Braked, a face ahead stays ahead: only what the vehicle is flying toward can come
+        // beside it while it moves sideways.
+        let ahead_m = self.previous_frd[0].max(0.0) * SIDE_LOOKAHEAD_S;
         let limits = self
             .memory
             .side_gaps(config.side_clearance_m, ahead_m)
             .speed_limits_mps(config.side_clearance_m);
-        let step = self.memory_step;
-        let (height, width) = (intrinsics.height_px, intrinsics.width_px);
-        for row in (step / 2..height).step_by(step) {
-            for column in (step / 2..width).step_by(step) {
-                let depth_m = match input {
-                    PlannerInput::Depth(map) => {
-                        let depth_m = f64::from(map.depth_m[[row, column]]);
-                        (depth_m.is_finite() && depth_m > 0.0).then_some(depth_m)
-                    }
-                    PlannerInput::Foreground(mask) => {
-                        mask[[row, column]].then_some(config.foreground_depth_m)
-                    }
-                };
-                if let Some(depth_m) = depth_m.filter(|&z| z < config.memory_range_m) {
-                    let point = intrinsics.back_project(column as f64, row as f64, depth_m);
-                    self.memory.remember(point);
+        for (row, column) in grid.pixels() {
+            let depth_m = match input {
+                PlannerInput::Depth(map) => {
+                    let depth_m = f64::from(map.depth_m[[row, column]]);
+                    (depth_m.is_finite() && depth_m > 0.0).then_some(depth_m)
                 }
+                PlannerInput::Foreground(mask) => {
+                    mask[[row, column]].then_some(config.foreground_depth_m)
+                }
+            };
+            if let Some(depth_m) = depth_m.filter(|&z| z < config.memory_range_m) {
+                let point = intrinsics.back_project(column as f64, row as f64, depth_m);
+                self.memory.remember(point);
             }
         }
         limits

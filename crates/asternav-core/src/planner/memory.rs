@@ -4,23 +4,28 @@
 //! image long before it is passed, and a dodge can then carry the vehicle sideways into it.
 //! This module owns the points that keep it in mind. Each frame, the points the input showed
 //! nearer than `memory_range_m` are remembered in the camera frame (x right, y down,
-//! z forward). Before the next frame they are moved against the vehicle's commanded motion
-//! (dead reckoning over a few seconds: the autopilot holds the heading, and its drift
-//! is centimetres per second). Points older than `memory_s` are forgotten, and so are
-//! points the new frame covers, because that frame replaces them.
+//! z forward), on a [`SampleGrid`] of the frame's pixels. Before the next frame they are
+//! moved against the vehicle's commanded motion (dead reckoning over a few seconds: the
+//! autopilot holds the heading, and its drift is centimetres per second). Points older
+//! than `memory_s` are forgotten, and so are points between the new frame's outermost
+//! samples, because that frame's samples replace them. A point in the thin margin beyond
+//! the outermost samples is kept: an obstacle leaving the view slowly crosses that margin
+//! on its way out, and no sample there would remember it again.
 //!
 //! The planner asks the memory one question: how far is the nearest remembered point
 //! beside the vehicle, on the left and on the right. A point is beside it when its height
 //! is within `side_clearance_m` of the camera's, and it lies between `side_clearance_m`
-//! behind and [`SIDE_LOOKAHEAD_S`] of cruise ahead. The planner then caps the lateral speed
+//! behind and [`SIDE_LOOKAHEAD_S`] of the current forward speed ahead (braked, nothing
+//! ahead comes beside the vehicle as it moves sideways). The planner then caps the lateral speed
 //! toward that side so the vehicle stops `side_clearance_m` short of it, and moves away
 //! from a point already nearer than that, which the view-driven dodge stopped pushing
 //! against when it left the view.
 
 use std::collections::VecDeque;
+use std::ops::{Range, RangeInclusive};
 
-/// How far ahead, in seconds of cruise, a remembered point still counts as beside the
-/// vehicle: one that near is reached before a sidestep could be undone.
+/// How far ahead, in seconds at the current forward speed, a remembered point still counts
+/// as beside the vehicle: one that near is reached before a sidestep could be undone.
 pub const SIDE_LOOKAHEAD_S: f64 = 1.0;
 
 /// The time over which a lateral speed toward a remembered obstacle must be able to stop
@@ -35,6 +40,57 @@ pub const MAX_POINTS: usize = 16_384;
 
 /// Largest number of pixels of one frame sampled into the memory (a grid over the frame).
 pub const MAX_SAMPLES_PER_FRAME: usize = 48 * 36;
+
+/// The pixels of each frame the memory remembers: every `step`-th row and column from
+/// `step / 2`, at most [`MAX_SAMPLES_PER_FRAME`] of them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleGrid {
+    step: usize,
+    rows: Range<usize>,
+    columns: Range<usize>,
+    /// From the first to the last sampled row and column, pixels; `None` when the frame is
+    /// too small along that side for any sample.
+    spanned_rows: Option<RangeInclusive<f64>>,
+    spanned_columns: Option<RangeInclusive<f64>>,
+}
+
+impl SampleGrid {
+    /// The grid for frames of `width_px` × `height_px`.
+    pub fn new(width_px: usize, height_px: usize) -> Self {
+        let pixels = (width_px * height_px) as f64;
+        let step = ((pixels / MAX_SAMPLES_PER_FRAME as f64).sqrt().ceil() as usize).max(1);
+        let first = step / 2;
+        let spanned = |len: usize| {
+            (len > first).then(|| first as f64..=(first + (len - 1 - first) / step * step) as f64)
+        };
+        Self {
+            step,
+            rows: first..height_px,
+            columns: first..width_px,
+            spanned_rows: spanned(height_px),
+            spanned_columns: spanned(width_px),
+        }
+    }
+
+    /// The sampled pixels, as (row, column).
+    pub fn pixels(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        self.rows.clone().step_by(self.step).flat_map(move |row| {
+            self.columns
+                .clone()
+                .step_by(self.step)
+                .map(move |column| (row, column))
+        })
+    }
+
+    /// Whether the image position (column, row), in pixels, lies between the outermost
+    /// samples, where a frame's samples stand for everything it shows.
+    pub fn spans(&self, [column, row]: [f64; 2]) -> bool {
+        let within = |spanned: &Option<RangeInclusive<f64>>, at: f64| {
+            spanned.as_ref().is_some_and(|range| range.contains(&at))
+        };
+        within(&self.spanned_columns, column) && within(&self.spanned_rows, row)
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Remembered {
@@ -79,20 +135,20 @@ impl ObstacleMemory {
 
     /// The vehicle moved by `displacement_m` (camera frame) over `dt_s`: every point moves
     /// the other way and ages. Points older than `keep_s`, and points for which
-    /// `in_view(position)` holds (the new frame sees them), are forgotten.
+    /// `replaced(position)` holds (the new frame's samples stand for them), are forgotten.
     pub fn advance(
         &mut self,
         displacement_m: [f64; 3],
         dt_s: f64,
         keep_s: f64,
-        in_view: impl Fn([f64; 3]) -> bool,
+        replaced: impl Fn([f64; 3]) -> bool,
     ) {
         self.points.retain_mut(|point| {
             for (coordinate, moved) in point.position_m.iter_mut().zip(displacement_m) {
                 *coordinate -= moved;
             }
             point.age_s += dt_s;
-            point.age_s <= keep_s && !in_view(point.position_m)
+            point.age_s <= keep_s && !replaced(point.position_m)
         });
     }
 
@@ -171,6 +227,26 @@ mod tests {
         assert_eq!(memory.len(), 1, "3.0 s old is still kept");
         memory.advance([0.0; 3], 0.125, 3.0, never);
         assert!(memory.is_empty(), "older than keep_s is forgotten");
+    }
+
+    #[test]
+    fn the_grid_samples_every_step_and_spans_its_outermost_samples() {
+        // 384 × 288 px: ⌈√(110 592 / 1728)⌉ = 8, samples at 4, 12, …, 380 and 4, …, 284.
+        let grid = SampleGrid::new(384, 288);
+        let pixels: Vec<_> = grid.pixels().collect();
+        assert_eq!(pixels.len(), 48 * 36);
+        assert_eq!(pixels[0], (4, 4));
+        assert_eq!(pixels[1], (4, 12));
+        assert_eq!(*pixels.last().unwrap(), (284, 380));
+        assert!(grid.spans([4.0, 4.0]) && grid.spans([380.0, 284.0]));
+        // The margins beyond the outermost samples, still inside the image.
+        assert!(!grid.spans([380.5, 100.0]) && !grid.spans([3.5, 100.0]));
+        assert!(!grid.spans([100.0, 284.5]));
+        // Small frames sample every pixel, so nothing in the image lies in a margin.
+        let grid = SampleGrid::new(3, 2);
+        assert_eq!(grid.pixels().count(), 6);
+        assert!(grid.spans([0.0, 0.0]) && grid.spans([2.0, 1.0]));
+        assert!(!grid.spans([2.2, 1.0]));
     }
 
     #[test]

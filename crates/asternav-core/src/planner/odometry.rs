@@ -344,7 +344,7 @@ fn align(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// The default camera's scale: 384 × 288 px, f = 988 px (±11° across), centred.
@@ -365,9 +365,9 @@ mod tests {
         (discriminant >= 0.0).then(|| (b - discriminant.sqrt()) / a)
     }
 
-    /// The depth map of poles at the camera-frame (x, z) centres given: no return beside
-    /// them.
-    fn frame(poles: &[[f64; 2]]) -> DepthMap {
+    /// The default camera's depth map of poles of radius 0.15 m at the camera-frame (x, z)
+    /// centres given: no return beside them.
+    pub(in crate::planner) fn frame(poles: &[[f64; 2]]) -> DepthMap {
         let mut map = DepthMap::zeros(SIZE_PX.1, SIZE_PX.0);
         for column in 0..SIZE_PX.0 {
             let nearest = poles
@@ -381,7 +381,7 @@ mod tests {
         map
     }
 
-    fn intrinsics() -> Intrinsics {
+    pub(in crate::planner) fn intrinsics() -> Intrinsics {
         Intrinsics {
             fx_px: FOCAL_PX,
             fy_px: FOCAL_PX,

@@ -806,15 +806,13 @@ fn the_memory_forgets_after_memory_s_and_on_reset() {
 }
 
 #[test]
-fn sees_is_the_pixel_grid_in_front_of_the_camera() {
+fn points_in_front_of_the_camera_project_through_the_pinhole() {
     let intrinsics = intrinsics();
-    // Column 63 is 0.315 right of the axis at unit depth; the grid ends half a pixel on.
-    assert!(intrinsics.sees([0.319, 0.0, 1.0]));
-    assert!(!intrinsics.sees([0.321, 0.0, 1.0]));
-    assert!(intrinsics.sees([-0.319, 0.239, 1.0]));
-    assert!(!intrinsics.sees([0.0, -0.241, 1.0]));
-    assert!(!intrinsics.sees([0.0, 0.0, -1.0]));
-    assert!(!intrinsics.sees([0.0, 0.0, 0.0]));
+    // 31.5 + 100 · 0.32 / 2 = 47.5 and 23.5 − 100 · 0.1 / 2 = 18.5.
+    let [column, row] = intrinsics.project([0.32, -0.1, 2.0]).unwrap();
+    assert!((column - 47.5).abs() < 1e-12 && (row - 18.5).abs() < 1e-12);
+    assert_eq!(intrinsics.project([0.0, 0.0, -1.0]), None);
+    assert_eq!(intrinsics.project([0.0, 0.0, 0.0]), None);
 }
 
 /// A planner with Z_F = 0.8 m (so patches at 0.9 m are remembered, never dodged) and a
@@ -854,4 +852,74 @@ fn a_remembered_obstacle_inside_the_clearance_is_sidestepped_away_from() {
     let plan = after_passing(&both);
     assert_eq!(plan.target.forward_mps, 0.0, "{plan:?}");
     assert!(close(plan.target.right_mps, 0.009, 1e-6), "{plan:?}");
+}
+
+#[test]
+fn an_obstacle_leaving_the_view_slowly_is_remembered_until_it_is_passed() {
+    use super::odometry::tests::{frame, intrinsics};
+    // A pole of radius 0.15 m, 0.45 m right of the track and 1.8 m ahead, in the default
+    // camera. Its inner face (0.3 m right) leaves the ±11° view 1.55 m ahead, beyond Z_F,
+    // so it is never dodged. It then crosses the image at 988 · 0.3 · 0.025 / 1.55² ≈ 3 px
+    // a frame: less than the 3.5 px margin beyond the memory's last sampled column (380 of
+    // 384), which it must cross on its way out.
+    let config = PlannerConfig {
+        smoothing_time_s: 0.0,
+        max_accel_mps2: 100.0,
+        side_clearance_m: 0.4,
+        visual_odometry: false,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let dt_s = 0.05;
+    // The vehicle flies the commands exactly, which is how the memory moves.
+    let (mut right_m, mut forward_m) = (0.0, 0.0);
+    for _ in 0..66 {
+        let map = frame(&[[0.45 - right_m, 1.8 - forward_m]]);
+        let plan = planner
+            .plan(PlannerInput::Depth(&map), dt_s as f32)
+            .unwrap();
+        right_m += f64::from(plan.command.right_mps) * dt_s;
+        forward_m += f64::from(plan.command.forward_mps) * dt_s;
+    }
+    // From 1.3 m on (the face within the 0.5 m look-ahead, where nothing is in view) the
+    // remembered face, 0.3 m right, moves the vehicle away from it at (gap − 0.4) / 0.5 s:
+    // over the last 0.7 s that closes 1 − e^(−1.4) of the 0.1 m, 7.5 cm.
+    assert!((1.64..1.66).contains(&forward_m), "{forward_m}");
+    assert!((-0.085..-0.065).contains(&right_m), "{right_m}");
+}
+
+#[test]
+fn braked_before_a_wide_face_the_planner_sidesteps_past_its_remembered_flanks() {
+    // A face 0.6 m ahead across the view but for the left 8 columns (open to 3 m) slows
+    // the vehicle to the blocked cruise of 0.125 m/s and dodges it left, at a lateral limit
+    // of 0.01 m/s; the memory keeps the face's points out to 0.19 m each side. 2.4 s later
+    // the face is 0.3 m ahead, nearer than the 0.4 m brake distance. The remembered flanks
+    // beyond the ±0.32 · 0.3 = 0.096 m view lie inside the 0.3 m clearance on both sides,
+    // but 0.3 m ahead: braked, the vehicle cannot come beside them, so they must not pin
+    // it between them. It stops and keeps dodging toward the opening.
+    let config = PlannerConfig {
+        smoothing_time_s: 0.0,
+        max_accel_mps2: 100.0,
+        max_lateral_mps: 0.01,
+        visual_odometry: false,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let face = |depth_m: f32| {
+        let mut face = Array2::from_elem((48, 64), depth_m);
+        face.slice_mut(s![.., ..8]).fill(3.0);
+        depth_map(face, 0.0)
+    };
+    let approach = planner.plan(PlannerInput::Depth(&face(0.6)), 0.05).unwrap();
+    assert!(
+        close(approach.command.forward_mps, 0.125, 1e-6),
+        "{approach:?}"
+    );
+    assert!(
+        close(approach.command.right_mps, -0.01, 1e-6),
+        "{approach:?}"
+    );
+    let braked = planner.plan(PlannerInput::Depth(&face(0.3)), 2.4).unwrap();
+    assert_eq!(braked.target.forward_mps, 0.0, "{braked:?}");
+    assert!(close(braked.target.right_mps, -0.01, 1e-6), "{braked:?}");
 }
