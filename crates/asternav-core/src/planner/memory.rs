@@ -22,7 +22,7 @@
 //! against when it left the view.
 
 use std::collections::VecDeque;
-use std::ops::{Range, RangeInclusive};
+use std::ops::RangeInclusive;
 
 /// How far ahead, in seconds at the current forward speed, a remembered point still counts
 /// as beside the vehicle: one that near is reached before a sidestep could be undone.
@@ -46,12 +46,10 @@ pub const MAX_SAMPLES_PER_FRAME: usize = 48 * 36;
 #[derive(Debug, Clone, PartialEq)]
 pub struct SampleGrid {
     step: usize,
-    rows: Range<usize>,
-    columns: Range<usize>,
-    /// From the first to the last sampled row and column, pixels; `None` when the frame is
-    /// too small along that side for any sample.
-    spanned_rows: Option<RangeInclusive<f64>>,
-    spanned_columns: Option<RangeInclusive<f64>>,
+    /// The first to the last sampled row and column; `None` when the frame is too small
+    /// along that side for any sample.
+    rows: Option<RangeInclusive<usize>>,
+    columns: Option<RangeInclusive<usize>>,
 }
 
 impl SampleGrid {
@@ -60,35 +58,32 @@ impl SampleGrid {
         let pixels = (width_px * height_px) as f64;
         let step = ((pixels / MAX_SAMPLES_PER_FRAME as f64).sqrt().ceil() as usize).max(1);
         let first = step / 2;
-        let spanned = |len: usize| {
-            (len > first).then(|| first as f64..=(first + (len - 1 - first) / step * step) as f64)
-        };
+        let sampled =
+            |len: usize| (len > first).then(|| first..=first + (len - 1 - first) / step * step);
         Self {
             step,
-            rows: first..height_px,
-            columns: first..width_px,
-            spanned_rows: spanned(height_px),
-            spanned_columns: spanned(width_px),
+            rows: sampled(height_px),
+            columns: sampled(width_px),
         }
     }
 
     /// The sampled pixels, as (row, column).
     pub fn pixels(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
-        self.rows.clone().step_by(self.step).flat_map(move |row| {
-            self.columns
-                .clone()
-                .step_by(self.step)
-                .map(move |column| (row, column))
-        })
+        let along = |range: &Option<RangeInclusive<usize>>| {
+            range.clone().into_iter().flatten().step_by(self.step)
+        };
+        along(&self.rows).flat_map(move |row| along(&self.columns).map(move |column| (row, column)))
     }
 
     /// Whether the image position (column, row), in pixels, lies between the outermost
     /// samples, where a frame's samples stand for everything it shows.
     pub fn spans(&self, [column, row]: [f64; 2]) -> bool {
-        let within = |spanned: &Option<RangeInclusive<f64>>, at: f64| {
-            spanned.as_ref().is_some_and(|range| range.contains(&at))
+        let within = |range: &Option<RangeInclusive<usize>>, at: f64| {
+            range
+                .as_ref()
+                .is_some_and(|range| (*range.start() as f64..=*range.end() as f64).contains(&at))
         };
-        within(&self.spanned_columns, column) && within(&self.spanned_rows, row)
+        within(&self.columns, column) && within(&self.rows, row)
     }
 }
 
