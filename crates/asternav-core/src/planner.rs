@@ -48,7 +48,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthMap;
 use crate::optics::Camera;
-use memory::{ObstacleMemory, SIDE_LOOKAHEAD_S, SampleGrid};
+use memory::{ObstacleMemory, SIDE_LOOKAHEAD_S, SIDE_SWEEP_AHEAD_M, SampleGrid};
 use odometry::Odometry;
 
 /// Why the planner refused a configuration or an input.
@@ -500,6 +500,12 @@ pub const FREE_SPACE_MAX_COLUMNS: usize = 96;
 /// which weighs depth.
 pub const WEAK_DODGE_SHARE: f64 = 0.1;
 
+/// How long after a frame's capture its command reaches the vehicle, s: one frame at the
+/// runtime's 20 Hz. Until then the vehicle flies the command before it, so the dead
+/// reckoning moves it by that one first. The simulator's loop has exactly this latency
+/// (`sim::flight`); the runtime's measured capture-to-setpoint time is less.
+pub const COMMAND_LATENCY_S: f64 = 0.05;
+
 /// What one frame's input says, before the limits.
 struct Scene {
     foreground_pixels: usize,
@@ -539,6 +545,9 @@ pub struct Planner {
     stack: Vec<usize>,
     /// The last command, FRD m/s.
     previous_frd: [f64; 3],
+    /// The command before `previous_frd`, FRD m/s, which the vehicle still flies for
+    /// [`COMMAND_LATENCY_S`] after each frame.
+    earlier_frd: [f64; 3],
     /// Obstacles seen in recent frames, in the newest frame's camera frame.
     memory: ObstacleMemory,
     /// The pixels of each frame the memory remembers.
@@ -573,6 +582,7 @@ impl Planner {
             labels: Vec::new(),
             stack: Vec::new(),
             previous_frd: [0.0; 3],
+            earlier_frd: [0.0; 3],
             memory: ObstacleMemory::default(),
             memory_grid: SampleGrid::new(intrinsics.width_px, intrinsics.height_px),
             odometry: Odometry::default(),
@@ -595,6 +605,7 @@ impl Planner {
     /// and the remembered obstacles, whose dead reckoning a fail-safe hold interrupts.
     pub fn reset(&mut self) {
         self.previous_frd = [0.0; 3];
+        self.earlier_frd = [0.0; 3];
         self.memory.clear();
         self.odometry.clear();
     }
@@ -685,16 +696,30 @@ impl Planner {
         (right / config.max_lateral_mps).max(down / config.max_vertical_mps)
     }
 
-    /// How far the vehicle moved since the last frame (camera frame, m): with
-    /// `visual_odometry`, the modelled response to the last command plus the error the
-    /// frames measure, which this depth frame then updates; without, the last command.
+    /// How far the vehicle moved since the last frame (camera frame, m), flying the command
+    /// before the last one for [`COMMAND_LATENCY_S`] and the last one after: with
+    /// `visual_odometry`, the modelled response to them plus the error the frames measure,
+    /// which this depth frame then updates; without, the commands themselves.
     fn dead_reckon(&mut self, input: PlannerInput<'_>, dt_s: f64) -> [f64; 3] {
-        let [forward, right, down] = self.previous_frd;
-        if !self.config.visual_odometry {
-            return [right * dt_s, down * dt_s, forward * dt_s];
+        let landed_s = COMMAND_LATENCY_S.min(dt_s);
+        let legs = [
+            (self.earlier_frd, landed_s),
+            (self.previous_frd, dt_s - landed_s),
+        ];
+        let mut moved_m = [0.0; 3];
+        for ([forward, right, down], leg_s) in legs {
+            let leg_m = if self.config.visual_odometry {
+                self.odometry.advance([right, down, forward], leg_s)
+            } else {
+                [right * leg_s, down * leg_s, forward * leg_s]
+            };
+            for (total, step) in moved_m.iter_mut().zip(leg_m) {
+                *total += step;
+            }
         }
-        let moved_m = self.odometry.advance([right, down, forward], dt_s);
-        if let PlannerInput::Depth(map) = input {
+        if self.config.visual_odometry
+            && let PlannerInput::Depth(map) = input
+        {
             let near_m = self.config.odometry_range_m;
             self.odometry.observe(map, &self.intrinsics, near_m, dt_s);
         }
@@ -716,9 +741,9 @@ impl Planner {
                 .project(point)
                 .is_some_and(|pixel| grid.spans(pixel))
         });
-        // Braked, a face ahead stays ahead: only what the vehicle is flying toward can come
-        // beside it while it moves sideways.
-        let ahead_m = self.previous_frd[0].max(0.0) * SIDE_LOOKAHEAD_S;
+        // Braked, a face ahead stays ahead: only what the vehicle is flying toward, or what
+        // its body sweeps, can come beside it while it moves sideways.
+        let ahead_m = (self.previous_frd[0].max(0.0) * SIDE_LOOKAHEAD_S).max(SIDE_SWEEP_AHEAD_M);
         let limits = self
             .memory
             .side_gaps(config.side_clearance_m, ahead_m)
@@ -1027,6 +1052,7 @@ impl Planner {
             1.0
         };
         let command = std::array::from_fn(|i| previous[i] + step[i] * shrink);
+        self.earlier_frd = self.previous_frd;
         self.previous_frd = command;
         command
     }

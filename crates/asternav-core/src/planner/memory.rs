@@ -15,8 +15,9 @@
 //! The planner asks the memory one question: how far is the nearest remembered point
 //! beside the vehicle, on the left and on the right. A point is beside it when its height
 //! is within `side_clearance_m` of the camera's, and it lies between `side_clearance_m`
-//! behind and [`SIDE_LOOKAHEAD_S`] of the current forward speed ahead (braked, nothing
-//! ahead comes beside the vehicle as it moves sideways). The planner then caps the lateral speed
+//! behind and [`SIDE_LOOKAHEAD_S`] of the current forward speed ahead, but at least
+//! [`SIDE_SWEEP_AHEAD_M`] (braked, only what the drone's body sweeps comes beside it as it
+//! moves sideways). The planner then caps the lateral speed
 //! toward that side so the vehicle stops `side_clearance_m` short of it, and moves away
 //! from a point already nearer than that, which the view-driven dodge stopped pushing
 //! against when it left the view.
@@ -27,6 +28,13 @@ use std::ops::RangeInclusive;
 /// How far ahead, in seconds at the current forward speed, a remembered point still counts
 /// as beside the vehicle: one that near is reached before a sidestep could be undone.
 pub const SIDE_LOOKAHEAD_S: f64 = 1.0;
+
+/// How far ahead a remembered point counts as beside the vehicle however slowly it flies,
+/// m: a sidestep sweeps the 210 mm drone's 0.105 m radius, plus the 0.05 m that a 0.1 m/s
+/// forward drift adds over [`SIDE_STOP_TIME_S`]. Braked 0.3–0.4 m before a face
+/// (`brake_distance_m`), the face's remembered flanks lie beyond it, so they do not pin the
+/// vehicle; a trunk beside it, its flank a few centimetres ahead, still holds it off.
+pub const SIDE_SWEEP_AHEAD_M: f64 = 0.15;
 
 /// The time over which a lateral speed toward a remembered obstacle must be able to stop
 /// within the gap left, s: the autopilot's response lag (about 0.35 s in ArduPilot's

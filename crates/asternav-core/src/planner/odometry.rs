@@ -474,9 +474,51 @@ pub(super) mod tests {
         assert_eq!(odometry.error_mps(), [0.0, 0.0]);
     }
 
+    /// Flies a planner `steps` frames toward `poles` (camera-frame (x, z) centres at the
+    /// start). The vehicle flies each command a frame late, as the simulator's loop does,
+    /// through the modelled response, and drifts right at `drift_mps`. Returns the planner
+    /// and each frame's command (right, forward) and lateral error estimate.
+    fn fly_planner(
+        config: crate::planner::PlannerConfig,
+        poles: &[[f64; 2]],
+        drift_mps: f64,
+        steps: usize,
+    ) -> (crate::planner::Planner, Vec<[f64; 2]>, Vec<f64>) {
+        use crate::planner::{Planner, PlannerInput};
+        let mut planner = Planner::new(config, intrinsics()).unwrap();
+        let dt_s = 0.05;
+        let (mut flown, mut landing) = ([0.0f64; 2], [0.0f64; 2]);
+        let (mut velocity_mps, mut position_m) = ([0.0f64; 2], [0.0f64; 2]);
+        let (mut commands, mut errors) = (Vec::new(), Vec::new());
+        for _ in 0..steps {
+            let response = 1.0 - (-dt_s / RESPONSE_TIME_S).exp();
+            for axis in 0..2 {
+                let before = velocity_mps[axis];
+                velocity_mps[axis] += response * (flown[axis] - before);
+                position_m[axis] += 0.5 * (before + velocity_mps[axis]) * dt_s;
+            }
+            position_m[0] += drift_mps * dt_s;
+            let seen: Vec<[f64; 2]> = poles
+                .iter()
+                .map(|&[x, z]| [x - position_m[0], z - position_m[1]])
+                .collect();
+            let plan = planner
+                .plan(PlannerInput::Depth(&frame(&seen)), dt_s as f32)
+                .unwrap();
+            let command = [
+                plan.command.right_mps.into(),
+                plan.command.forward_mps.into(),
+            ];
+            (flown, landing) = (landing, command);
+            commands.push(command);
+            errors.push(planner.velocity_error_mps()[0]);
+        }
+        (planner, commands, errors)
+    }
+
     #[test]
     fn the_planner_cancels_a_measured_drift_while_flying_forward() {
-        use crate::planner::{Planner, PlannerConfig, PlannerInput};
+        use crate::planner::PlannerConfig;
         let drift_mps = 0.08;
         for visual_odometry in [true, false] {
             // Z_F 0.5 m: the poles, 2.3 m ahead and nearer than 1.3 m only after 2 s, are
@@ -489,39 +531,35 @@ pub(super) mod tests {
                 visual_odometry,
                 ..PlannerConfig::default()
             };
-            let mut planner = Planner::new(config, intrinsics()).unwrap();
-            let (dt_s, mut command, mut velocity_mps) = (0.05, [0.0f64; 2], [0.0f64; 2]);
-            let mut position_m = [0.0f64; 2];
-            for _ in 0..40 {
-                // The vehicle: the modelled response to the command, plus the drift sideways.
-                let response = 1.0 - (-dt_s / RESPONSE_TIME_S).exp();
-                for axis in 0..2 {
-                    let before = velocity_mps[axis];
-                    velocity_mps[axis] += response * (command[axis] - before);
-                    position_m[axis] += 0.5 * (before + velocity_mps[axis]) * dt_s;
-                }
-                position_m[0] += drift_mps * dt_s;
-                let seen: Vec<[f64; 2]> = [[0.25, 2.3], [-0.3, 2.6]]
-                    .iter()
-                    .map(|&[x, z]| [x - position_m[0], z - position_m[1]])
-                    .collect();
-                let map = frame(&seen);
-                let plan = planner
-                    .plan(PlannerInput::Depth(&map), dt_s as f32)
-                    .unwrap();
-                command = [
-                    plan.command.right_mps.into(),
-                    plan.command.forward_mps.into(),
-                ];
-            }
-            let right_mps = command[0];
+            let poles = [[0.25, 2.3], [-0.3, 2.6]];
+            let (planner, commands, _) = fly_planner(config, &poles, drift_mps, 40);
+            let [right_mps, forward_mps] = commands[commands.len() - 1];
             if visual_odometry {
                 assert!((right_mps + drift_mps).abs() < 0.015, "{right_mps}");
                 assert!((planner.velocity_error_mps()[0] - drift_mps).abs() < 0.015);
             } else {
                 assert_eq!(right_mps, 0.0);
             }
-            assert_eq!(command[1], 0.5);
+            assert_eq!(forward_mps, 0.5);
         }
+    }
+
+    #[test]
+    fn a_dodge_flown_a_frame_late_reads_no_error() {
+        // Poles 0.2 m right and 0.25 m left of the track, 2.2 and 2.4 m ahead: the planner
+        // dodges between them at up to 0.2 m/s once they read nearer than Z_F. Without
+        // drift the vehicle flies exactly the modelled response to each command, a frame
+        // late, so every alignment finds no shift. A model that had each command act at
+        // once reads the lag of each change of speed as an error (0.007 m/s here).
+        let config = crate::planner::PlannerConfig {
+            max_lateral_mps: 0.2,
+            ..crate::planner::PlannerConfig::default()
+        };
+        let poles = [[0.2, 2.2], [-0.25, 2.4]];
+        let (_, commands, errors) = fly_planner(config, &poles, 0.0, 40);
+        let dodge_mps = commands.iter().map(|c| c[0].abs()).fold(0.0, f64::max);
+        assert!(dodge_mps > 0.1, "{dodge_mps}");
+        let worst_mps = errors.iter().map(|e| e.abs()).fold(0.0, f64::max);
+        assert!(worst_mps < 0.002, "{worst_mps}");
     }
 }

@@ -871,15 +871,19 @@ fn an_obstacle_leaving_the_view_slowly_is_remembered_until_it_is_passed() {
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
     let dt_s = 0.05;
-    // The vehicle flies the commands exactly, which is how the memory moves.
+    // The vehicle flies each command exactly but a frame late, as the simulator's loop
+    // does, which is how the memory moves; 68 frames fly the first 66 commands.
     let (mut right_m, mut forward_m) = (0.0, 0.0);
-    for _ in 0..66 {
+    let (mut flown, mut landing) = ([0.0; 2], [0.0; 2]);
+    for _ in 0..68 {
+        right_m += flown[0] * dt_s;
+        forward_m += flown[1] * dt_s;
         let map = frame(&[[0.45 - right_m, 1.8 - forward_m]]);
         let plan = planner
             .plan(PlannerInput::Depth(&map), dt_s as f32)
             .unwrap();
-        right_m += f64::from(plan.command.right_mps) * dt_s;
-        forward_m += f64::from(plan.command.forward_mps) * dt_s;
+        let command = [plan.command.right_mps, plan.command.forward_mps].map(f64::from);
+        (flown, landing) = (landing, command);
     }
     // From 1.3 m on (the face within the 0.5 m look-ahead, where nothing is in view) the
     // remembered face, 0.3 m right, moves the vehicle away from it at (gap − 0.4) / 0.5 s:
@@ -920,6 +924,38 @@ fn braked_before_a_wide_face_the_planner_sidesteps_past_its_remembered_flanks() 
         "{approach:?}"
     );
     let braked = planner.plan(PlannerInput::Depth(&face(0.3)), 2.4).unwrap();
+    assert_eq!(braked.target.forward_mps, 0.0, "{braked:?}");
+    assert!(close(braked.target.right_mps, -0.01, 1e-6), "{braked:?}");
+}
+
+#[test]
+fn braked_beside_a_remembered_trunk_the_planner_does_not_sidestep_into_it() {
+    // A trunk's flank in the right 8 columns at 0.8 m (x = 0.196–0.26 m) is remembered while
+    // the vehicle cruises past at 0.5 m/s. 1.5 s later the flank is 0.05 m ahead, beside the
+    // vehicle, and a face 0.3 m ahead, open on the right, brakes it and pushes it right.
+    // Braked, the flank is still inside the body's 0.15 m sweep ahead and inside the 0.3 m
+    // clearance, so the next frame must move the vehicle away from it (left, at the
+    // 0.01 m/s limit), not toward the opening and into the trunk.
+    let config = PlannerConfig {
+        smoothing_time_s: 0.0,
+        max_accel_mps2: 100.0,
+        max_lateral_mps: 0.01,
+        visual_odometry: false,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let mut flank = open_scene();
+    flank.slice_mut(s![.., 56..]).fill(0.8);
+    let cruise = planner
+        .plan(PlannerInput::Depth(&depth_map(flank, 0.0)), 0.05)
+        .unwrap();
+    assert!(close(cruise.command.forward_mps, 0.5, 1e-6), "{cruise:?}");
+    let mut face = Array2::from_elem((48, 64), 0.3);
+    face.slice_mut(s![.., 56..]).fill(3.0);
+    let face = depth_map(face, 0.0);
+    let braking = planner.plan(PlannerInput::Depth(&face), 1.5).unwrap();
+    assert_eq!(braking.target.forward_mps, 0.0, "{braking:?}");
+    let braked = planner.plan(PlannerInput::Depth(&face), 0.05).unwrap();
     assert_eq!(braked.target.forward_mps, 0.0, "{braked:?}");
     assert!(close(braked.target.right_mps, -0.01, 1e-6), "{braked:?}");
 }
