@@ -931,7 +931,8 @@ fn braked_before_a_wide_face_the_planner_sidesteps_past_its_remembered_flanks() 
 #[test]
 fn braked_beside_a_remembered_trunk_the_planner_does_not_sidestep_into_it() {
     // A trunk's flank in the right 8 columns at 0.8 m (x = 0.196–0.26 m) is remembered while
-    // the vehicle cruises past at 0.5 m/s. 1.5 s later the flank is 0.05 m ahead, beside the
+    // the vehicle cruises past at 0.5 m/s. 1.5 s later (the first 50 ms of it still at the
+    // hover that the cruise command replaced) the flank is 0.075 m ahead, beside the
     // vehicle, and a face 0.3 m ahead, open on the right, brakes it and pushes it right.
     // Braked, the flank is still inside the body's 0.15 m sweep ahead and inside the 0.3 m
     // clearance, so the next frame must move the vehicle away from it (left, at the
