@@ -892,6 +892,18 @@ fn an_obstacle_leaving_the_view_slowly_is_remembered_until_it_is_passed() {
     assert!((-0.085..-0.065).contains(&right_m), "{right_m}");
 }
 
+/// For the braked tests: commands land unsmoothed, sideways at most 0.01 m/s, and the
+/// memory moves by them, so the side a braked vehicle chooses is the lateral target's sign.
+fn braked_dodge_config() -> PlannerConfig {
+    PlannerConfig {
+        smoothing_time_s: 0.0,
+        max_accel_mps2: 100.0,
+        max_lateral_mps: 0.01,
+        visual_odometry: false,
+        ..PlannerConfig::default()
+    }
+}
+
 #[test]
 fn braked_before_a_wide_face_the_planner_sidesteps_past_its_remembered_flanks() {
     // A face 0.6 m ahead across the view but for the left 8 columns (open to 3 m) slows
@@ -901,14 +913,7 @@ fn braked_before_a_wide_face_the_planner_sidesteps_past_its_remembered_flanks() 
     // beyond the ±0.32 · 0.3 = 0.096 m view lie inside the 0.3 m clearance on both sides,
     // but 0.3 m ahead: braked, the vehicle cannot come beside them, so they must not pin
     // it between them. It stops and keeps dodging toward the opening.
-    let config = PlannerConfig {
-        smoothing_time_s: 0.0,
-        max_accel_mps2: 100.0,
-        max_lateral_mps: 0.01,
-        visual_odometry: false,
-        ..PlannerConfig::default()
-    };
-    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let mut planner = Planner::new(braked_dodge_config(), intrinsics()).unwrap();
     let face = |depth_m: f32| {
         let mut face = Array2::from_elem((48, 64), depth_m);
         face.slice_mut(s![.., ..8]).fill(3.0);
@@ -937,14 +942,7 @@ fn braked_beside_a_remembered_trunk_the_planner_does_not_sidestep_into_it() {
     // Braked, the flank is still inside the body's 0.15 m sweep ahead and inside the 0.3 m
     // clearance, so the next frame must move the vehicle away from it (left, at the
     // 0.01 m/s limit), not toward the opening and into the trunk.
-    let config = PlannerConfig {
-        smoothing_time_s: 0.0,
-        max_accel_mps2: 100.0,
-        max_lateral_mps: 0.01,
-        visual_odometry: false,
-        ..PlannerConfig::default()
-    };
-    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let mut planner = Planner::new(braked_dodge_config(), intrinsics()).unwrap();
     let mut flank = open_scene();
     flank.slice_mut(s![.., 56..]).fill(0.8);
     let cruise = planner
