@@ -705,21 +705,15 @@ impl Planner {
         let legs = [
             (self.earlier_frd, landed_s),
             (self.previous_frd, dt_s - landed_s),
-        ];
-        let mut moved_m = [0.0; 3];
-        for ([forward, right, down], leg_s) in legs {
-            let leg_m = if self.config.visual_odometry {
-                self.odometry.advance([right, down, forward], leg_s)
-            } else {
-                [right * leg_s, down * leg_s, forward * leg_s]
-            };
-            for (total, step) in moved_m.iter_mut().zip(leg_m) {
-                *total += step;
-            }
+        ]
+        .map(|([forward, right, down], leg_s)| ([right, down, forward], leg_s));
+        if !self.config.visual_odometry {
+            return legs.iter().fold([0.0; 3], |moved_m, (command_mps, leg_s)| {
+                std::array::from_fn(|axis| moved_m[axis] + command_mps[axis] * leg_s)
+            });
         }
-        if self.config.visual_odometry
-            && let PlannerInput::Depth(map) = input
-        {
+        let moved_m = self.odometry.advance(&legs);
+        if let PlannerInput::Depth(map) = input {
             let near_m = self.config.odometry_range_m;
             self.odometry.observe(map, &self.intrinsics, near_m, dt_s);
         }

@@ -127,16 +127,20 @@ impl Odometry {
         self.error_mps
     }
 
-    /// The vehicle held `command_mps` (camera frame) for `dt_s`: advances the modelled
-    /// response and returns the estimated true displacement (camera frame, m), the modelled
-    /// one plus the error.
-    pub fn advance(&mut self, command_mps: [f64; 3], dt_s: f64) -> [f64; 3] {
-        let response = 1.0 - (-dt_s / RESPONSE_TIME_S).exp();
+    /// The vehicle held each command (camera frame, m/s) for its time (s), in turn:
+    /// advances the modelled response through them and returns the estimated true
+    /// displacement (camera frame, m), the modelled one plus the error.
+    pub fn advance(&mut self, legs: &[([f64; 3], f64)]) -> [f64; 3] {
         let mut moved_m = [0.0; 3];
-        for axis in 0..3 {
-            let before = self.modelled_mps[axis];
-            self.modelled_mps[axis] += response * (command_mps[axis] - before);
-            moved_m[axis] = 0.5 * (before + self.modelled_mps[axis]) * dt_s;
+        let mut dt_s = 0.0;
+        for &(command_mps, leg_s) in legs {
+            let response = 1.0 - (-leg_s / RESPONSE_TIME_S).exp();
+            for axis in 0..3 {
+                let before = self.modelled_mps[axis];
+                self.modelled_mps[axis] += response * (command_mps[axis] - before);
+                moved_m[axis] += 0.5 * (before + self.modelled_mps[axis]) * leg_s;
+            }
+            dt_s += leg_s;
         }
         for keyframe in &mut self.keyframes {
             for (total, step) in keyframe.moved_m.iter_mut().zip(moved_m) {
@@ -402,7 +406,7 @@ pub(super) mod tests {
         let command = [0.0, 0.0, 0.5];
         let mut modelled_mps = [0.0f64; 2];
         for _ in 0..50 {
-            let moved_m = odometry.advance(command, dt_s);
+            let moved_m = odometry.advance(&[(command, dt_s)]);
             assert!(moved_m.iter().all(|m| m.is_finite()));
             let response = 1.0 - (-dt_s / RESPONSE_TIME_S).exp();
             let before = modelled_mps;
@@ -444,7 +448,7 @@ pub(super) mod tests {
         let mut modelled_mps = 0.0f64;
         let mut travelled_m = 0.0;
         for _ in 0..40 {
-            odometry.advance([0.0, 0.0, 0.5], dt_s);
+            odometry.advance(&[([0.0, 0.0, 0.5], dt_s)]);
             let before = modelled_mps;
             modelled_mps += (1.0 - (-dt_s / RESPONSE_TIME_S).exp()) * (0.5 - modelled_mps);
             travelled_m += 0.5 * (before + modelled_mps) * dt_s + error_mps[1] * dt_s;
@@ -459,7 +463,7 @@ pub(super) mod tests {
         // Open space: no return anywhere. Unmeasured, the estimate fades with the error's
         // correlation time.
         for _ in 0..80 {
-            odometry.advance([0.0, 0.0, 0.5], dt_s);
+            odometry.advance(&[([0.0, 0.0, 0.5], dt_s)]);
             odometry.observe(
                 &DepthMap::zeros(SIZE_PX.1, SIZE_PX.0),
                 &intrinsics(),
