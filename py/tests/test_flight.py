@@ -209,8 +209,11 @@ def test_bad_scenes_are_named(tmp_path: Path) -> None:
 
 
 def test_summary_counts_against_a_hand_made_record() -> None:
-    def run(kind: str, duration: float) -> dict[str, Any]:
-        return {"outcome": {"kind": kind}, "duration_s": duration, "track": []}
+    def run(kind: str, duration: float, seen: float | None = None) -> dict[str, Any]:
+        return {
+            "outcome": {"kind": kind}, "duration_s": duration, "track": [],
+            "hit_seen_before_s": seen,
+        }  # fmt: skip
 
     record = {
         "mode": "in-process", "backend": "asternet", "seed": 7, "real_time_factor": 2.0,
@@ -219,16 +222,35 @@ def test_summary_counts_against_a_hand_made_record() -> None:
             "name": "boxes", "source": "preset boxes, seed 7", "runs": 3, "successes": 2,
             "success_rate": 2 / 3, "traversability": 4.8, "ambient_lux": 0.001,
             "failures": {"collision: box": 1},
-            "flights": [run("success", 10.0), run("success", 8.0), run("collision", 2.0)],
+            "flights": [run("success", 10.0), run("success", 8.0), run("collision", 2.0, 0.05)],
+        }, {
+            "name": "forest2", "source": "preset forest2, seed 7", "runs": 4, "successes": 0,
+            "success_rate": 0.0, "traversability": 8.2, "ambient_lux": 0.1,
+            "failures": {"collision: pole": 3, "timeout": 1},
+            "flights": [
+                run("collision", 5.0), run("collision", 9.0, 3.7), run("collision", 8.0, 1.5),
+                run("timeout", 90.0),
+            ],
         }],
     }  # fmt: skip
     result = flight.summary(record)
-    assert result["runs"] == 3
+    assert result["runs"] == 7
     assert result["successes"] == 2
     assert result["scenes"]["boxes"]["mean_duration_s"] == pytest.approx(20.0 / 3)
+    assert result["scenes"]["boxes"]["collisions_last_seen"] == {
+        "never_in_view": 0, "in_view": 1, "left_view_s_before": [],
+    }  # fmt: skip
+    assert result["scenes"]["forest2"]["collisions_last_seen"] == {
+        "never_in_view": 1, "in_view": 0, "left_view_s_before": [1.5, 3.7],
+    }  # fmt: skip
     table = flight.markdown(result)
     assert "| boxes | 4.80 (4.80) | 0.001 lux (indoor) | 2/3 (66.7%) | 90% |" in table
     assert "- boxes: 1 x collision: box" in table
+    assert "- boxes: 0 never in view, 1 in view\n" in table
+    assert (
+        "- forest2: 1 never in view, 0 in view, 2 after it left the view 1.5 to 3.7 s before "
+        "(median 3.7 s)"
+    ) in table
 
 
 def test_a_missing_simulator_says_where_it_looked(tmp_path: Path) -> None:

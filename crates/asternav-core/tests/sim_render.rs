@@ -312,6 +312,44 @@ fn a_pole_shows_its_hand_computed_depth_and_columns() {
     );
 }
 
+#[test]
+fn a_frame_lists_the_obstacles_it_shows_at_their_nearest_depth() {
+    // In front of a wall 2 m ahead: a Ø 43 mm pole 1.5 m ahead and 0.2 m to the left, whose
+    // front-most point (X, D − r) faces the camera, so its nearest depth is 1.5 − 0.0215 m
+    // (plus under 0.1 mm, as no column passes exactly through that point). Hidden behind the
+    // wall, a pole 3 m ahead; beside the view (34° off the axis), a pole 1.5 m ahead and
+    // 1 m to the right.
+    let pole = |ahead_m: f64, left_m: f64| Obstacle::Pole {
+        base_m: [CAMERA_M[0] + ahead_m, left_m],
+        height_m: 4.0,
+        diameter_m: 0.043,
+        material: matte(0.3),
+    };
+    let mut scene = empty_scene(0.0);
+    scene.obstacles = vec![
+        pole(1.5, 0.2),
+        wall(2.0, 0.0, matte(0.3)),
+        pole(3.0, 0.0),
+        pole(1.5, -1.0),
+    ];
+    let mut renderer = Renderer::new(&BankSpec::default(), noiseless()).expect("renderer");
+    let frame = render(&mut renderer, &scene, &pose(), 0);
+    let shown: Vec<usize> = frame.shown.iter().map(|s| s.obstacle).collect();
+    assert_eq!(shown, [0, 1]);
+    let (pole_m, wall_m) = (frame.shown[0].nearest_m, frame.shown[1].nearest_m);
+    assert!((f64::from(pole_m) - 1.4785).abs() < 1e-4, "{pole_m}");
+    assert!((f64::from(wall_m) - 2.0).abs() < 1e-5, "{wall_m}");
+    // Beyond the range rendered, the wall is not shown.
+    let near_only = RenderOptions {
+        max_range_m: 1.9,
+        ..noiseless()
+    };
+    let mut renderer = Renderer::new(&BankSpec::default(), near_only).expect("renderer");
+    let frame = render(&mut renderer, &scene, &pose(), 0);
+    let shown: Vec<usize> = frame.shown.iter().map(|s| s.obstacle).collect();
+    assert_eq!(shown, [0]);
+}
+
 /// A projector with one dot straight along its axis, with one D435 dot's power.
 fn single_dot_spec(dir: &std::path::Path, aperture: Aperture) -> BankSpec {
     let path = dir.join("one-dot.png");
@@ -608,6 +646,7 @@ fn bad_input_is_an_error_naming_it() {
     let mut small = RenderedFrame {
         image: Array2::zeros((10, 10)),
         depth_m: Array2::zeros((10, 10)),
+        shown: Vec::new(),
     };
     let text = message(renderer.render(&scene, &pose(), &mut rng, &mut small));
     assert!(text.contains("10x10") && text.contains("288x384"), "{text}");

@@ -3,9 +3,9 @@
 Runs ``asternav-sim flight`` (the Rust simulator: renderer, vehicle and either the runtime's
 perception in-process or the unmodified ``asternav-onboard`` in the loop), follows its
 progress, and writes the summary JSON and a report folder: ``report.md`` with the success
-rate per scene (scene, traversability, ambient light, SR) and the failure reasons, a
-top-down plot of every scene's trajectories and collisions, and ``flights.json`` with every
-flight's full record.
+rate per scene (scene, traversability, ambient light, SR), the failure reasons and when the
+obstacle each collision hit was last in view, a top-down plot of every scene's trajectories
+and collisions, and ``flights.json`` with every flight's full record.
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ PAPER_TABLE_I = {
     "boxes": (4.80, "indoor", 0.90),
     "dark-objects": (3.50, "indoor", 0.90),
 }
+
+#: A collision whose obstacle a frame showed this recently was in view when it happened,
+#: s: two 20 Hz ticks.
+IN_VIEW_S = 0.1
 
 
 class FlightError(AsterNavError):
@@ -156,6 +160,7 @@ def summary(record: dict[str, Any]) -> dict[str, Any]:
             "traversability": scene["traversability"],
             "ambient_lux": scene["ambient_lux"],
             "failures": scene["failures"],
+            "collisions_last_seen": last_seen(scene["flights"]),
             "mean_duration_s": sum(f["duration_s"] for f in scene["flights"]) / scene["runs"],
         }
     runs = sum(s["runs"] for s in scenes.values())
@@ -172,6 +177,32 @@ def summary(record: dict[str, Any]) -> dict[str, Any]:
         "simulated_s": record["simulated_s"],
         "scenes": scenes,
     }
+
+
+def last_seen(flights: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The collisions by when a frame last showed the obstacle hit within the perception's
+    range (the simulator's ``hit_seen_before_s``): never, in view at the collision, or
+    that many seconds after it left the view, ascending."""
+    seen = [f.get("hit_seen_before_s") for f in flights if f["outcome"]["kind"] == "collision"]
+    return {
+        "never_in_view": sum(s is None for s in seen),
+        "in_view": sum(s is not None and s <= IN_VIEW_S for s in seen),
+        "left_view_s_before": sorted(s for s in seen if s is not None and s > IN_VIEW_S),
+    }
+
+
+def last_seen_line(name: str, seen: dict[str, Any]) -> str | None:
+    """One report line for :func:`last_seen`, or ``None`` without collisions."""
+    left = seen["left_view_s_before"]
+    if seen["never_in_view"] + seen["in_view"] + len(left) == 0:
+        return None
+    parts = [f"{seen['never_in_view']} never in view", f"{seen['in_view']} in view"]
+    if left:
+        parts.append(
+            f"{len(left)} after it left the view {left[0]:.1f} to {left[-1]:.1f} s before "
+            f"(median {left[len(left) // 2]:.1f} s)"
+        )
+    return f"- {name}: " + ", ".join(parts)
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -207,6 +238,20 @@ def markdown(result: dict[str, Any]) -> str:
         lines.append("None.")
     for name, reason, count in failures:
         lines.append(f"- {name}: {count} x {reason}")
+    sightings = [
+        line
+        for name, scene in result["scenes"].items()
+        if (line := last_seen_line(name, scene["collisions_last_seen"])) is not None
+    ]
+    if sightings:
+        lines += [
+            "",
+            "Collisions by when a frame last showed the obstacle hit within 2.5 m, the "
+            "perception's range (the camera sees ±11° across, so one beside the drone is out "
+            "of view):",
+            "",
+            *sightings,
+        ]
     lines += ["", "Top-down trajectories: `<scene>.png` (green: success, red: failure)."]
     return "\n".join(lines) + "\n"
 

@@ -182,9 +182,20 @@ pub struct FlightRecord {
     /// Flight time during which the autopilot's fence changed the target velocity, s.
     #[serde(default)]
     pub fence_limited_s: f64,
+    /// For a collision, how long before it a frame last showed the obstacle hit nearer than
+    /// [`SEEN_RANGE_M`], s: about a frame when it was in view, more when it had left the
+    /// view, and `None` when no frame ever showed it in range (or the flight did not end
+    /// in a collision).
+    #[serde(default)]
+    pub hit_seen_before_s: Option<f64>,
     /// The track, one point per tick.
     pub track: Vec<TrackPoint>,
 }
+
+/// The depth within which a frame counts as showing an obstacle, m: the shipped bank's far
+/// plane (`bank::default_depths_m`), beyond which AsterNet reads no depth and the DoG path
+/// no foreground.
+pub const SEEN_RANGE_M: f64 = 2.5;
 
 /// Seeds of the independent random streams of one flight.
 fn stream_seed(seed: u64, stream: u64) -> u64 {
@@ -226,13 +237,23 @@ pub fn fly(
         frames: 0,
         missed_setpoints: 0,
         fence_limited_s: 0.0,
+        hit_seen_before_s: None,
         track: Vec::new(),
+    };
+    let mut last_seen_s = vec![None; scene.obstacles.len()];
+    let mut note_shown = |t_s: f64, frame: &RenderedFrame| {
+        for shown in &frame.shown {
+            if f64::from(shown.nearest_m) <= SEEN_RANGE_M {
+                last_seen_s[shown.obstacle] = Some(t_s);
+            }
+        }
     };
     pilot.begin_flight();
     for tick in -i64::from(params.warmup_ticks)..0 {
         let t_s = tick as f64 * period_s;
         pilot.command(t_s)?;
         renderer.render(scene, &vehicle.pose(), &mut sensor_rng, &mut frame)?;
+        note_shown(t_s, &frame);
         pilot.observe(t_s, &frame)?;
     }
     let mut setpoint = None;
@@ -257,6 +278,7 @@ pub fn fly(
             setpoint_frd_mps: setpoint,
         });
         renderer.render(scene, &vehicle.pose(), &mut sensor_rng, &mut frame)?;
+        note_shown(t_s, &frame);
         record.frames += 1;
         pilot.observe(t_s, &frame)?;
         for _ in 0..substeps {
@@ -267,6 +289,9 @@ pub fn fly(
         }
         tick += 1;
     };
+    if let Outcome::Collision { obstacle, .. } = &outcome {
+        record.hit_seen_before_s = last_seen_s[*obstacle].map(|t_s| vehicle.time_s() - t_s);
+    }
     record.outcome = outcome;
     record.duration_s = vehicle.time_s();
     record.fence_limited_s = vehicle.fence_limited_s();
@@ -436,6 +461,41 @@ mod tests {
         // 20 warm-up frames, then one per tick until the collision.
         assert_eq!(pilot.frames, 20 + record.frames);
         assert_eq!(record.track.len() as u64, record.frames);
+        // The wall fills the view to the end, so the last frame, at most a 50 ms tick
+        // before the collision, showed it.
+        let seen_before_s = record.hit_seen_before_s.expect("the wall was in view");
+        assert!((0.0..0.05).contains(&seen_before_s), "{seen_before_s}");
+    }
+
+    #[test]
+    fn a_sidestep_into_a_pole_beside_the_start_hits_what_no_frame_showed() {
+        // A Ø 0.1 m pole 0.5 m to the right of the start, 90° off the ±11° view. Flying right
+        // at 0.5 m/s, the sphere touches it at y = −0.345.
+        let mut scene = wall_scene();
+        scene.obstacles.push(Obstacle::Pole {
+            base_m: [0.5, -0.5],
+            height_m: 3.0,
+            diameter_m: 0.1,
+            material: Material {
+                albedo: 0.5,
+                texture: Texture::Matte,
+            },
+        });
+        let mut pilot = scripted(0.0, 0.5, 0.0);
+        let record = fly(&scene, &mut renderer(), &mut pilot, &calm(), 0).unwrap();
+        assert_eq!(
+            record.outcome,
+            Outcome::Collision {
+                obstacle: 1,
+                obstacle_kind: "pole".to_owned()
+            }
+        );
+        assert!(
+            (record.end_m[1] + 0.345).abs() < 0.005,
+            "{:?}",
+            record.end_m
+        );
+        assert_eq!(record.hit_seen_before_s, None);
     }
 
     #[test]

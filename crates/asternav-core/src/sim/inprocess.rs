@@ -130,6 +130,7 @@ mod tests {
         let frame = RenderedFrame {
             image: Array2::zeros((2, 2)),
             depth_m: array![[0.3, 1.75], [0.0, 4.0]],
+            shown: Vec::new(),
         };
         truth.fill(&frame);
         assert_eq!(truth.map.depth_m, array![[0.3, 1.75], [2.5, 2.5]]);

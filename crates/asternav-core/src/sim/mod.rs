@@ -42,7 +42,7 @@ pub mod vehicle;
 pub use material::{Material, Texture};
 pub use presets::{PRESET_NAMES, preset};
 pub use render::{
-    AMBIENT_PHOTON_FLUX_PER_LUX, RenderError, RenderOptions, RenderedFrame, Renderer,
+    AMBIENT_PHOTON_FLUX_PER_LUX, RenderError, RenderOptions, RenderedFrame, Renderer, ShownObstacle,
 };
 pub use scene::{Hit, Obstacle, Pose, Scene, Volume};
 pub use traversability::{Traversability, TraversabilityParams, traversability};

@@ -266,6 +266,18 @@ pub struct RenderedFrame {
     /// True depth (camera-frame z, metres) of the surface each pixel sees; 0 where nothing
     /// lies within [`RenderOptions::max_range_m`].
     pub depth_m: Array2<f32>,
+    /// The obstacles that some pixel sees within [`RenderOptions::max_range_m`], by index,
+    /// ascending: what a flight needs to say whether the obstacle it hit was ever in view.
+    pub shown: Vec<ShownObstacle>,
+}
+
+/// An obstacle a frame shows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShownObstacle {
+    /// Its index in the scene.
+    pub obstacle: usize,
+    /// The least true depth (camera-frame z) of the pixels that see it, m.
+    pub nearest_m: f32,
 }
 
 /// A projector dot's ray, fixed in the camera frame.
@@ -305,8 +317,15 @@ struct Scratch {
     electrons: Vec<f64>,
     ambient: Vec<f64>,
     depth: Vec<f32>,
+    /// The obstacle each pixel sees within range, [`NO_OBSTACLE`] where none.
+    surface: Vec<u32>,
+    /// The least depth at which the frame shows each obstacle, m (∞ where it does not).
+    nearest_shown_m: Vec<f32>,
     image: Vec<f32>,
 }
+
+/// [`Scratch::surface`] of a pixel that sees the floor, or nothing.
+const NO_OBSTACLE: u32 = u32::MAX;
 
 impl Renderer {
     /// A renderer for the camera, aperture, projector (pattern and pose) and PSF model of
@@ -391,6 +410,7 @@ impl Renderer {
         RenderedFrame {
             image: Array2::zeros((self.height, self.width)),
             depth_m: Array2::zeros((self.height, self.width)),
+            shown: Vec::new(),
         }
     }
 
@@ -421,6 +441,7 @@ impl Renderer {
         let pixels = self.height * self.width;
         let scratch = &mut self.scratch;
         scratch.depth.resize(pixels, 0.0);
+        scratch.surface.resize(pixels, NO_OBSTACLE);
         scratch.ambient.resize(pixels, 0.0);
         let ambient_per_albedo = self.ambient_electrons_per_lux * scene.ambient_lux;
         depth_pass(
@@ -432,7 +453,28 @@ impl Renderer {
             &self.options,
             ambient_per_albedo,
             &mut scratch.depth,
+            &mut scratch.surface,
             &mut scratch.ambient,
+        );
+        let nearest_shown_m = &mut scratch.nearest_shown_m;
+        nearest_shown_m.clear();
+        nearest_shown_m.resize(scene.obstacles.len(), f32::INFINITY);
+        for (&obstacle, &depth_m) in scratch.surface.iter().zip(&scratch.depth) {
+            if obstacle != NO_OBSTACLE {
+                let nearest_m = &mut nearest_shown_m[obstacle as usize];
+                *nearest_m = nearest_m.min(depth_m);
+            }
+        }
+        out.shown.clear();
+        out.shown.extend(
+            nearest_shown_m
+                .iter()
+                .enumerate()
+                .filter(|(_, depth_m)| depth_m.is_finite())
+                .map(|(obstacle, &nearest_m)| ShownObstacle {
+                    obstacle,
+                    nearest_m,
+                }),
         );
 
         scratch.electrons.clear();
@@ -886,17 +928,19 @@ fn depth_pass(
     options: &RenderOptions,
     ambient_per_albedo: f64,
     depth: &mut [f32],
+    surface: &mut [u32],
     ambient: &mut [f64],
 ) {
     let origin = view.camera_in_world;
     depth
         .par_chunks_mut(width)
+        .zip(surface.par_chunks_mut(width))
         .zip(ambient.par_chunks_mut(width))
         .zip(pixel_rays.par_chunks(width))
         .enumerate()
         .for_each_init(
             || (Vec::with_capacity(width), Vec::with_capacity(width)),
-            |(directions, nearest), (row, ((depth_row, ambient_row), rays))| {
+            |(directions, nearest), (row, (((depth_row, surface_row), ambient_row), rays))| {
                 directions.clear();
                 directions.extend(rays.iter().map(|r| view.world_from_camera * r));
                 // The nearest surface of each pixel so far: the floor, then obstacles.
@@ -939,10 +983,15 @@ fn depth_pass(
                             .albedo_with(&(origin + directions[col] * distance_m), &mut lattice),
                     };
                     let cos_axis = rays[col].z;
-                    depth_row[col] = if distance_m <= options.max_range_m {
+                    let in_range = distance_m <= options.max_range_m;
+                    depth_row[col] = if in_range {
                         (distance_m * cos_axis) as f32
                     } else {
                         0.0
+                    };
+                    surface_row[col] = match surface {
+                        Some(k) if in_range => candidates[k].index as u32,
+                        _ => NO_OBSTACLE,
                     };
                     ambient_row[col] = ambient_per_albedo * albedo * cos_axis.powi(4);
                 }
