@@ -336,9 +336,21 @@ fn a_frame_lists_the_obstacles_it_shows_at_their_nearest_depth() {
     let frame = render(&mut renderer, &scene, &pose(), 0);
     let shown: Vec<usize> = frame.shown.iter().map(|s| s.obstacle).collect();
     assert_eq!(shown, [0, 1]);
-    let (pole_m, wall_m) = (frame.shown[0].nearest_m, frame.shown[1].nearest_m);
-    assert!((f64::from(pole_m) - 1.4785).abs() < 1e-4, "{pole_m}");
-    assert!((f64::from(wall_m) - 2.0).abs() < 1e-5, "{wall_m}");
+    let (pole, wall) = (frame.shown[0], frame.shown[1]);
+    assert!(
+        (f64::from(pole.nearest_m) - 1.4785).abs() < 1e-4,
+        "{pole:?}"
+    );
+    // Its farthest pixel is the one nearest a silhouette edge: column 71 (t = −0.11936, just
+    // inside the tangent at t = −0.11890) meets the circle at s = 1.4971 m, by the formula
+    // of `a_pole_shows_its_hand_computed_depth_and_columns`. Every row of a column sees the
+    // vertical pole at the same depth.
+    assert!(
+        (f64::from(pole.farthest_m) - 1.4971).abs() < 1e-3,
+        "{pole:?}"
+    );
+    assert!((f64::from(wall.nearest_m) - 2.0).abs() < 1e-5, "{wall:?}");
+    assert!((f64::from(wall.farthest_m) - 2.0).abs() < 1e-5, "{wall:?}");
     // Beyond the range rendered, the wall is not shown.
     let near_only = RenderOptions {
         max_range_m: 1.9,

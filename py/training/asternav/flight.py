@@ -180,9 +180,9 @@ def summary(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def last_seen(flights: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The collisions by when a frame last showed the obstacle hit within the perception's
-    range (the simulator's ``hit_seen_before_s``): never, in view at the collision, or
-    that many seconds after it left the view, ascending."""
+    """The collisions by when a frame last showed the obstacle hit at a depth the
+    perception reads (the simulator's ``hit_seen_before_s``): never, in view at the
+    collision, or that many seconds after it left the view or came too near, ascending."""
     seen = [f.get("hit_seen_before_s") for f in flights if f["outcome"]["kind"] == "collision"]
     return {
         "never_in_view": sum(s is None for s in seen),
@@ -246,9 +246,9 @@ def markdown(result: dict[str, Any]) -> str:
     if sightings:
         lines += [
             "",
-            "Collisions by when a frame last showed the obstacle hit within 2.5 m, the "
-            "perception's range (the camera sees ±11° across, so one beside the drone is out "
-            "of view):",
+            "Collisions by when a frame last showed the obstacle hit at 0.5-2.5 m, the "
+            "depths the perception reads (the camera sees ±11° across, so an obstacle beside "
+            "the drone is out of view):",
             "",
             *sightings,
         ]

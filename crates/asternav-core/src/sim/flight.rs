@@ -182,20 +182,19 @@ pub struct FlightRecord {
     /// Flight time during which the autopilot's fence changed the target velocity, s.
     #[serde(default)]
     pub fence_limited_s: f64,
-    /// For a collision, how long before it a frame last showed the obstacle hit nearer than
-    /// [`SEEN_RANGE_M`], s: about a frame when it was in view, more when it had left the
-    /// view, and `None` when no frame ever showed it in range (or the flight did not end
-    /// in a collision).
+    /// For a collision, how long before it a frame last showed the obstacle hit at a depth
+    /// within [`SEEN_DEPTHS_M`], s: about a frame when it was in view, more when it had
+    /// left the view (or come nearer than the perception reads), and `None` when no frame
+    /// ever showed it there (or the flight did not end in a collision).
     #[serde(default)]
     pub hit_seen_before_s: Option<f64>,
     /// The track, one point per tick.
     pub track: Vec<TrackPoint>,
 }
 
-/// The depth within which a frame counts as showing an obstacle, m: the shipped bank's far
-/// plane (`bank::default_depths_m`), beyond which AsterNet reads no depth and the DoG path
-/// no foreground.
-pub const SEEN_RANGE_M: f64 = 2.5;
+/// The depths at which a frame counts as showing an obstacle, m: the shipped bank's near and
+/// far planes (`bank::default_depths_m`), the depths AsterNet reads.
+pub const SEEN_DEPTHS_M: std::ops::RangeInclusive<f64> = 0.5..=2.5;
 
 /// Seeds of the independent random streams of one flight.
 fn stream_seed(seed: u64, stream: u64) -> u64 {
@@ -243,7 +242,8 @@ pub fn fly(
     let mut last_seen_s = vec![None; scene.obstacles.len()];
     let mut note_shown = |t_s: f64, frame: &RenderedFrame| {
         for shown in &frame.shown {
-            if f64::from(shown.nearest_m) <= SEEN_RANGE_M {
+            let (nearest_m, farthest_m) = (f64::from(shown.nearest_m), f64::from(shown.farthest_m));
+            if nearest_m <= *SEEN_DEPTHS_M.end() && farthest_m >= *SEEN_DEPTHS_M.start() {
                 last_seen_s[shown.obstacle] = Some(t_s);
             }
         }
@@ -461,10 +461,11 @@ mod tests {
         // 20 warm-up frames, then one per tick until the collision.
         assert_eq!(pilot.frames, 20 + record.frames);
         assert_eq!(record.track.len() as u64, record.frames);
-        // The wall fills the view to the end, so the last frame, at most a 50 ms tick
-        // before the collision, showed it.
+        // The wall fills the view to the end, but the perception reads it only down to
+        // 0.5 m: the last frame that showed it there came at a tick when the drone was at
+        // x = 2.45–2.5 (a 50 ms tick at 1 m/s), and it flew on at 1 m/s to touch at 2.895.
         let seen_before_s = record.hit_seen_before_s.expect("the wall was in view");
-        assert!((0.0..0.05).contains(&seen_before_s), "{seen_before_s}");
+        assert!((0.39..0.45).contains(&seen_before_s), "{seen_before_s}");
     }
 
     #[test]

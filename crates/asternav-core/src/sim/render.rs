@@ -276,8 +276,9 @@ pub struct RenderedFrame {
 pub struct ShownObstacle {
     /// Its index in the scene.
     pub obstacle: usize,
-    /// The least true depth (camera-frame z) of the pixels that see it, m.
+    /// The least and the greatest true depth (camera-frame z) of the pixels that see it, m.
     pub nearest_m: f32,
+    pub farthest_m: f32,
 }
 
 /// A projector dot's ray, fixed in the camera frame.
@@ -319,8 +320,9 @@ struct Scratch {
     depth: Vec<f32>,
     /// The obstacle each pixel sees within range, [`NO_OBSTACLE`] where none.
     surface: Vec<u32>,
-    /// The least depth at which the frame shows each obstacle, m (∞ where it does not).
-    nearest_shown_m: Vec<f32>,
+    /// The least and greatest depth at which the frame shows each obstacle, m ((∞, −∞)
+    /// where it does not).
+    shown_depths_m: Vec<(f32, f32)>,
     image: Vec<f32>,
 }
 
@@ -456,24 +458,26 @@ impl Renderer {
             &mut scratch.surface,
             &mut scratch.ambient,
         );
-        let nearest_shown_m = &mut scratch.nearest_shown_m;
-        nearest_shown_m.clear();
-        nearest_shown_m.resize(scene.obstacles.len(), f32::INFINITY);
+        let shown_depths_m = &mut scratch.shown_depths_m;
+        shown_depths_m.clear();
+        shown_depths_m.resize(scene.obstacles.len(), (f32::INFINITY, f32::NEG_INFINITY));
         for (&obstacle, &depth_m) in scratch.surface.iter().zip(&scratch.depth) {
             if obstacle != NO_OBSTACLE {
-                let nearest_m = &mut nearest_shown_m[obstacle as usize];
+                let (nearest_m, farthest_m) = &mut shown_depths_m[obstacle as usize];
                 *nearest_m = nearest_m.min(depth_m);
+                *farthest_m = farthest_m.max(depth_m);
             }
         }
         out.shown.clear();
         out.shown.extend(
-            nearest_shown_m
+            shown_depths_m
                 .iter()
                 .enumerate()
-                .filter(|(_, depth_m)| depth_m.is_finite())
-                .map(|(obstacle, &nearest_m)| ShownObstacle {
+                .filter(|(_, (nearest_m, _))| nearest_m.is_finite())
+                .map(|(obstacle, &(nearest_m, farthest_m))| ShownObstacle {
                     obstacle,
                     nearest_m,
+                    farthest_m,
                 }),
         );
 
