@@ -276,8 +276,9 @@ pub struct RenderedFrame {
 pub struct ShownObstacle {
     /// Its index in the scene.
     pub obstacle: usize,
-    /// The least and the greatest true depth (camera-frame z) of the pixels that see it, m.
+    /// The least true depth (camera-frame z) of the pixels that see it, m.
     pub nearest_m: f32,
+    /// The greatest true depth of the pixels that see it, m.
     pub farthest_m: f32,
 }
 
