@@ -219,10 +219,13 @@ def test_summary_counts_against_a_hand_made_record() -> None:
         "mode": "in-process", "backend": "asternet", "seed": 7, "real_time_factor": 2.0,
         "wall_s": 10.0, "simulated_s": 20.0,
         "scenes": [{
-            "name": "boxes", "source": "preset boxes, seed 7", "runs": 3, "successes": 2,
-            "success_rate": 2 / 3, "traversability": 4.8, "ambient_lux": 0.001,
-            "failures": {"collision: box": 1},
-            "flights": [run("success", 10.0), run("success", 8.0), run("collision", 2.0, 0.05)],
+            "name": "boxes", "source": "preset boxes, seed 7", "runs": 4, "successes": 2,
+            "success_rate": 2 / 4, "traversability": 4.8, "ambient_lux": 0.001,
+            "failures": {"collision: box": 2},
+            "flights": [
+                run("success", 10.0), run("success", 8.0), run("collision", 2.0, 0.05),
+                run("collision", 4.0, 2.1),
+            ],
         }, {
             "name": "forest2", "source": "preset forest2, seed 7", "runs": 4, "successes": 0,
             "success_rate": 0.0, "traversability": 8.2, "ambient_lux": 0.1,
@@ -234,19 +237,19 @@ def test_summary_counts_against_a_hand_made_record() -> None:
         }],
     }  # fmt: skip
     result = flight.summary(record)
-    assert result["runs"] == 7
+    assert result["runs"] == 8
     assert result["successes"] == 2
-    assert result["scenes"]["boxes"]["mean_duration_s"] == pytest.approx(20.0 / 3)
+    assert result["scenes"]["boxes"]["mean_duration_s"] == pytest.approx(24.0 / 4)
     assert result["scenes"]["boxes"]["collisions_last_seen"] == {
-        "never_in_view": 0, "in_view": 1, "left_view_s_before": [],
+        "never_in_view": 0, "in_view": 1, "left_view_s_before": [2.1],
     }  # fmt: skip
     assert result["scenes"]["forest2"]["collisions_last_seen"] == {
         "never_in_view": 1, "in_view": 0, "left_view_s_before": [1.5, 3.7],
     }  # fmt: skip
     table = flight.markdown(result)
-    assert "| boxes | 4.80 (4.80) | 0.001 lux (indoor) | 2/3 (66.7%) | 90% |" in table
-    assert "- boxes: 1 x collision: box" in table
-    assert "- boxes: 0 never in view, 1 in view\n" in table
+    assert "| boxes | 4.80 (4.80) | 0.001 lux (indoor) | 2/4 (50.0%) | 90% |" in table
+    assert "- boxes: 2 x collision: box" in table
+    assert "- boxes: 0 never in view, 1 in view, 1 after it left the view 2.1 s before\n" in table
     assert (
         "- forest2: 1 never in view, 0 in view, 2 after it left the view 1.5 to 3.7 s before "
         "(median 3.7 s)"

@@ -197,7 +197,9 @@ def last_seen_line(name: str, seen: dict[str, Any]) -> str | None:
     if seen["never_in_view"] + seen["in_view"] + len(left) == 0:
         return None
     parts = [f"{seen['never_in_view']} never in view", f"{seen['in_view']} in view"]
-    if left:
+    if len(left) == 1:
+        parts.append(f"1 after it left the view {left[0]:.1f} s before")
+    elif left:
         parts.append(
             f"{len(left)} after it left the view {left[0]:.1f} to {left[-1]:.1f} s before "
             f"(median {left[len(left) // 2]:.1f} s)"
