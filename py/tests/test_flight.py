@@ -217,7 +217,7 @@ def test_summary_counts_against_a_hand_made_record() -> None:
 
     record = {
         "mode": "in-process", "backend": "asternet", "seed": 7, "real_time_factor": 2.0,
-        "wall_s": 10.0, "simulated_s": 20.0,
+        "wall_s": 10.0, "simulated_s": 20.0, "seen_depths_m": [0.5, 2.5],
         "scenes": [{
             "name": "boxes", "source": "preset boxes, seed 7", "runs": 4, "successes": 2,
             "success_rate": 2 / 4, "traversability": 4.8, "ambient_lux": 0.001,
@@ -247,6 +247,7 @@ def test_summary_counts_against_a_hand_made_record() -> None:
         "never_in_view": 1, "in_view": 0, "left_view_s_before": [1.5, 3.7],
     }  # fmt: skip
     table = flight.markdown(result)
+    assert "hit at 0.5-2.5 m, the depths the perception reads" in table
     assert "| boxes | 4.80 (4.80) | 0.001 lux (indoor) | 2/4 (50.0%) | 90% |" in table
     assert "- boxes: 2 x collision: box" in table
     assert "- boxes: 0 never in view, 1 in view, 1 after it left the view 2.1 s before\n" in table

@@ -175,6 +175,7 @@ def summary(record: dict[str, Any]) -> dict[str, Any]:
         "real_time_factor": record["real_time_factor"],
         "wall_s": record["wall_s"],
         "simulated_s": record["simulated_s"],
+        "seen_depths_m": record["seen_depths_m"],
         "scenes": scenes,
     }
 
@@ -246,11 +247,12 @@ def markdown(result: dict[str, Any]) -> str:
         if (line := last_seen_line(name, scene["collisions_last_seen"])) is not None
     ]
     if sightings:
+        near_m, far_m = result["seen_depths_m"]
         lines += [
             "",
-            "Collisions by when a frame last showed the obstacle hit at 0.5-2.5 m, the "
-            "depths the perception reads (the camera sees ±11° across, so an obstacle beside "
-            "the drone is out of view):",
+            f"Collisions by when a frame last showed the obstacle hit at {near_m:g}-{far_m:g} m, "
+            "the depths the perception reads (the view is narrow, so an obstacle beside the "
+            "drone is out of it):",
             "",
             *sightings,
         ]

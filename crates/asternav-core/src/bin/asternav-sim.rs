@@ -289,6 +289,9 @@ struct Report {
     seed: u64,
     runs_per_scene: u32,
     flight: FlightParams,
+    /// The depths at which a frame counts as showing an obstacle (`hit_seen_before_s`): the
+    /// bank's nearest and farthest planes, m.
+    seen_depths_m: [f64; 2],
     simulated_s: f64,
     wall_s: f64,
     real_time_factor: f64,
@@ -728,6 +731,7 @@ fn run_flights(args: &FlightArgs) -> Result<()> {
         seed: args.seed,
         runs_per_scene: args.runs,
         flight: params,
+        seen_depths_m: [*renderer.planes_m().start(), *renderer.planes_m().end()],
         simulated_s,
         wall_s,
         real_time_factor: simulated_s / wall_s,

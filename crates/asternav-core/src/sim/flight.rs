@@ -183,7 +183,7 @@ pub struct FlightRecord {
     #[serde(default)]
     pub fence_limited_s: f64,
     /// For a collision, how long before it a frame last showed the obstacle hit at a depth
-    /// within [`SEEN_DEPTHS_M`], s: about a frame when it was in view, more when it had
+    /// within the renderer's [`Renderer::planes_m`], the depths the perception reads, s: about a frame when it was in view, more when it had
     /// left the view (or come nearer than the perception reads), and `None` when no frame
     /// ever showed it there (or the flight did not end in a collision).
     #[serde(default)]
@@ -191,10 +191,6 @@ pub struct FlightRecord {
     /// The track, one point per tick.
     pub track: Vec<TrackPoint>,
 }
-
-/// The depths at which a frame counts as showing an obstacle, m: the shipped bank's near and
-/// far planes (`bank::default_depths_m`), the depths AsterNet reads.
-pub const SEEN_DEPTHS_M: std::ops::RangeInclusive<f64> = 0.5..=2.5;
 
 /// Seeds of the independent random streams of one flight.
 fn stream_seed(seed: u64, stream: u64) -> u64 {
@@ -240,10 +236,11 @@ pub fn fly(
         track: Vec::new(),
     };
     let mut last_seen_s = vec![None; scene.obstacles.len()];
+    let readable_m = renderer.planes_m().clone();
     let mut note_shown = |t_s: f64, frame: &RenderedFrame| {
         for shown in &frame.shown {
             let (nearest_m, farthest_m) = (f64::from(shown.nearest_m), f64::from(shown.farthest_m));
-            if nearest_m <= *SEEN_DEPTHS_M.end() && farthest_m >= *SEEN_DEPTHS_M.start() {
+            if nearest_m <= *readable_m.end() && farthest_m >= *readable_m.start() {
                 last_seen_s[shown.obstacle] = Some(t_s);
             }
         }

@@ -60,6 +60,7 @@
 
 use std::collections::hash_map::Entry;
 use std::collections::{HashMap, HashSet};
+use std::ops::RangeInclusive;
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use ndarray::Array2;
@@ -310,6 +311,8 @@ pub struct Renderer {
     psf: PsfCache,
     /// Reach of the in-focus kernel beyond the dot, pixels, plus slack.
     kernel_slack_px: f64,
+    /// The bank's nearest to farthest plane, m: the depths the bank's perception reads.
+    planes_m: RangeInclusive<f64>,
     scratch: Scratch,
 }
 
@@ -332,7 +335,7 @@ const NO_OBSTACLE: u32 = u32::MAX;
 
 impl Renderer {
     /// A renderer for the camera, aperture, projector (pattern and pose) and PSF model of
-    /// `spec` (its depths and wall albedo are not used).
+    /// `spec` (its wall albedo is not used, and its depths only give [`Self::planes_m`]).
     pub fn new(spec: &BankSpec, options: RenderOptions) -> Result<Self, RenderError> {
         let camera = spec.camera;
         camera.validate()?;
@@ -399,6 +402,10 @@ impl Renderer {
             ambient_electrons_per_lux,
             psf,
             kernel_slack_px,
+            planes_m: match (spec.depths_m.first(), spec.depths_m.last()) {
+                (Some(&near_m), Some(&far_m)) => near_m..=far_m,
+                _ => f64::INFINITY..=f64::NEG_INFINITY,
+            },
             scratch: Scratch::default(),
         })
     }
@@ -420,6 +427,12 @@ impl Renderer {
     /// The options the renderer was built with.
     pub fn options(&self) -> &RenderOptions {
         &self.options
+    }
+
+    /// The spec's nearest to farthest depth plane, m: the depths a perception calibrated
+    /// on that bank reads (empty when the spec has no planes).
+    pub fn planes_m(&self) -> &RangeInclusive<f64> {
+        &self.planes_m
     }
 
     /// Renders `scene` seen from the drone at `pose` into `out`. `rng` draws the sensor
@@ -794,8 +807,8 @@ struct Candidate {
 }
 
 struct PixelRect {
-    rows: std::ops::RangeInclusive<usize>,
-    cols: std::ops::RangeInclusive<usize>,
+    rows: RangeInclusive<usize>,
+    cols: RangeInclusive<usize>,
 }
 
 /// Bounds of a projection in a viewer's frame, in (x/z, y/z).
@@ -1054,7 +1067,7 @@ struct PsfCache {
     blur_step_px: f64,
     subpixel_steps: f64,
     /// Bins allowed: the nearest dot depth to the largest below infinity.
-    bins: std::ops::RangeInclusive<i32>,
+    bins: RangeInclusive<i32>,
     limit_bytes: usize,
     bytes: usize,
     fine: HashMap<i32, FinePsf>,
