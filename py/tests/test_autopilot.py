@@ -19,7 +19,7 @@ mavlink = mavutil.mavlink
 
 PERIOD_S = 0.1
 ONBOARD_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
-VELOCITY_ONLY = 0x0DC7  # 3527: ignore position, acceleration, yaw and yaw rate
+VELOCITY_AND_YAW_RATE = 0x05C7  # 1479: ignore position, acceleration and yaw
 
 
 def free_udp_port() -> int:
@@ -105,18 +105,19 @@ def test_pause_stops_heartbeats_and_resume_restarts_them(
 def test_records_setpoints_with_their_fields(link: tuple[FakeAutopilot, Any]) -> None:
     autopilot, companion = link
 
-    def send(vx: float, vy: float, vz: float) -> None:
+    def send(vx: float, vy: float, vz: float, yaw_rate: float = 0.0) -> None:
         companion.mav.set_position_target_local_ned_send(
-            0, 1, 1, mavlink.MAV_FRAME_BODY_OFFSET_NED, VELOCITY_ONLY,
-            0, 0, 0, vx, vy, vz, 0, 0, 0, 0, 0,
+            0, 1, 1, mavlink.MAV_FRAME_BODY_OFFSET_NED, VELOCITY_AND_YAW_RATE,
+            0, 0, 0, vx, vy, vz, 0, 0, 0, 0, yaw_rate,
         )  # fmt: skip
 
-    send(1.5, -0.25, 0.125)
+    send(1.5, -0.25, 0.125, yaw_rate=0.5)
     assert autopilot.wait_for(lambda: len(autopilot.setpoints()) == 1, timeout_s=3)
     [first] = autopilot.setpoints()
     assert first.frame == mavlink.MAV_FRAME_BODY_OFFSET_NED == 9
-    assert first.type_mask == 3527
+    assert first.type_mask == 1479
     assert (first.vx_mps, first.vy_mps, first.vz_mps) == (1.5, -0.25, 0.125)
+    assert first.yaw_rate_radps == 0.5
 
     later = time.monotonic()
     assert first.time_s < later
@@ -165,7 +166,7 @@ def offer_setpoints(port: int, autopilot: FakeAutopilot, key: bytes | None) -> b
         since = time.monotonic()
         for _ in range(3):
             companion.mav.set_position_target_local_ned_send(
-                0, 1, 1, mavlink.MAV_FRAME_BODY_OFFSET_NED, VELOCITY_ONLY,
+                0, 1, 1, mavlink.MAV_FRAME_BODY_OFFSET_NED, VELOCITY_AND_YAW_RATE,
                 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0,
             )  # fmt: skip
             time.sleep(0.05)

@@ -32,7 +32,8 @@ from asternav.telemetry import decode_depth, decode_json, encode_frame
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "models" / "asternet-lite.onnx"
 BODY_OFFSET_NED = 9
-VELOCITY_ONLY = 3527
+VELOCITY_AND_YAW_RATE = 1479
+MAX_YAW_RATE_RADPS = 1.0
 FORWARD_SPEED_MPS = 0.5
 MAX_LATERAL_MPS = 1.0
 MAX_VERTICAL_MPS = 0.5
@@ -262,12 +263,13 @@ def test_setpoints_follow_guided_and_armed_and_stop_when_the_autopilot_goes_quie
         window = autopilot.setpoints(since=window_start)
         assert len(window) >= 20, f"{len(window)} setpoints in 2 s is under 10 Hz"
         for setpoint in window:
-            assert (setpoint.frame, setpoint.type_mask) == (BODY_OFFSET_NED, VELOCITY_ONLY)
+            assert (setpoint.frame, setpoint.type_mask) == (BODY_OFFSET_NED, VELOCITY_AND_YAW_RATE)
             velocity = (setpoint.vx_mps, setpoint.vy_mps, setpoint.vz_mps)
             assert all(math.isfinite(v) for v in velocity)
             assert 0.0 <= setpoint.vx_mps <= FORWARD_SPEED_MPS + 1e-6
             assert abs(setpoint.vy_mps) <= MAX_LATERAL_MPS + 1e-6
             assert abs(setpoint.vz_mps) <= MAX_VERTICAL_MPS + 1e-6
+            assert abs(setpoint.yaw_rate_radps) <= MAX_YAW_RATE_RADPS + 1e-6
         assert first.time_s < window_start
         heartbeats = autopilot.companion_heartbeats()
         assert heartbeats
@@ -346,7 +348,7 @@ def test_the_dog_backend_flies_on_the_same_frames(
         telemetry = subscribe(loop)
         setpoints = wait_setpoints(autopilot, after=0.0, count=20, timeout_s=START_TIMEOUT_S)
         for setpoint in setpoints:
-            assert (setpoint.frame, setpoint.type_mask) == (BODY_OFFSET_NED, VELOCITY_ONLY)
+            assert (setpoint.frame, setpoint.type_mask) == (BODY_OFFSET_NED, VELOCITY_AND_YAW_RATE)
             assert 0.0 <= setpoint.vx_mps <= FORWARD_SPEED_MPS + 1e-6
             assert abs(setpoint.vy_mps) <= MAX_LATERAL_MPS + 1e-6
         depth = telemetry.latest("depth", 10.0, lambda d: d.sequence > 0)

@@ -87,6 +87,7 @@ CMD: dict[str, Any] = {
     "forward_mps": 1.0,
     "right_mps": -0.25,
     "down_mps": 0,
+    "yaw_rate_radps": 0.125,
     "hold": False,
     "sent": True,
 }

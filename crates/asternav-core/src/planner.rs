@@ -249,6 +249,14 @@ pub struct PlannerConfig {
     /// Like `memory_range_m` it must lie below the depth network's far limit, but open space
     /// read at that limit only weakens an alignment, so it may come closer to it.
     pub odometry_range_m: f64,
+    /// Turn rate per radian between the nose and the commanded velocity's direction, 1/s,
+    /// [0, 20]: the camera turns to look where the vehicle goes, the cruise pulls back along
+    /// the start heading, and sideways speed is held to what the view has covered
+    /// ([`WEAK_DODGE_SHARE`] beyond it). 0, the default, never turns: the nose keeps the
+    /// start heading (docs/flight.md "Yaw" measures both).
+    pub yaw_gain_per_s: f64,
+    /// Largest turn rate, rad/s, (0, 10].
+    pub max_yaw_rate_radps: f64,
 }
 
 impl Default for PlannerConfig {
@@ -273,6 +281,8 @@ impl Default for PlannerConfig {
             side_clearance_m: 0.3,
             visual_odometry: true,
             odometry_range_m: 2.4,
+            yaw_gain_per_s: 0.0,
+            max_yaw_rate_radps: 1.0,
         }
     }
 }
@@ -421,6 +431,18 @@ impl PlannerConfig {
                 Open(0.0),
                 Closed(20.0),
             ),
+            (
+                "yaw_gain_per_s",
+                self.yaw_gain_per_s,
+                Closed(0.0),
+                Closed(20.0),
+            ),
+            (
+                "max_yaw_rate_radps",
+                self.max_yaw_rate_radps,
+                Open(0.0),
+                Closed(10.0),
+            ),
         ];
         // NaN fails every comparison, so it is reported like any other out-of-range value.
         for (name, value, low, high) in checks {
@@ -439,7 +461,7 @@ pub enum PlannerInput<'a> {
     Foreground(ArrayView2<'a, bool>),
 }
 
-/// A velocity in the MAVLink body frame FRD, m/s.
+/// A velocity in the MAVLink body frame FRD, m/s, and a yaw rate.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct VelocityCommand {
     /// Along the body's nose.
@@ -448,6 +470,9 @@ pub struct VelocityCommand {
     pub right_mps: f32,
     /// Toward the ground (body down).
     pub down_mps: f32,
+    /// Turn rate about body down, rad/s: positive turns the nose to the right (clockwise
+    /// seen from above), as MAVLink's `yaw_rate`.
+    pub yaw_rate_radps: f32,
 }
 
 impl VelocityCommand {
@@ -456,18 +481,27 @@ impl VelocityCommand {
         forward_mps: 0.0,
         right_mps: 0.0,
         down_mps: 0.0,
+        yaw_rate_radps: 0.0,
     };
 
     /// Whether every component is finite.
     pub fn is_finite(&self) -> bool {
-        self.forward_mps.is_finite() && self.right_mps.is_finite() && self.down_mps.is_finite()
+        [
+            self.forward_mps,
+            self.right_mps,
+            self.down_mps,
+            self.yaw_rate_radps,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
     }
 
-    fn from_frd([forward, right, down]: [f64; 3]) -> Self {
+    fn from_frd([forward, right, down]: [f64; 3], yaw_rate_radps: f64) -> Self {
         Self {
             forward_mps: forward as f32,
             right_mps: right as f32,
             down_mps: down as f32,
+            yaw_rate_radps: yaw_rate_radps as f32,
         }
     }
 }
@@ -505,6 +539,18 @@ pub const WEAK_DODGE_SHARE: f64 = 0.1;
 /// reckoning moves it by that one first. The simulator's loop has exactly this latency
 /// (`sim::flight`); the runtime's measured capture-to-setpoint time is less.
 pub const COMMAND_LATENCY_S: f64 = 0.05;
+
+/// Time constant of the autopilot's response to a turn-rate command that the planner models
+/// its heading with, s: ArduPilot Copter's attitude input shaping (`ATC_INPUT_TC`, 0.15 s by
+/// default).
+pub const YAW_RESPONSE_TIME_S: f64 = 0.15;
+
+/// Where a point (camera frame, m) lies once the camera has turned right by `angle_rad`
+/// about its vertical axis: what was ahead moves to the left.
+pub fn turned_right([x, y, z]: [f64; 3], angle_rad: f64) -> [f64; 3] {
+    let (sin, cos) = angle_rad.sin_cos();
+    [x * cos - z * sin, y, x * sin + z * cos]
+}
 
 /// What one frame's input says, before the limits.
 struct Scene {
@@ -548,6 +594,15 @@ pub struct Planner {
     /// The command before `previous_frd`, FRD m/s, which the vehicle still flies for
     /// [`COMMAND_LATENCY_S`] after each frame.
     earlier_frd: [f64; 3],
+    /// The last turn-rate command and the one before it, rad/s (as the velocities above).
+    previous_yaw_radps: f64,
+    earlier_yaw_radps: f64,
+    /// The vehicle's modelled turn rate ([`YAW_RESPONSE_TIME_S`]), rad/s.
+    modelled_yaw_radps: f64,
+    /// How far the nose has turned right of the start heading, the course, rad.
+    heading_rad: f64,
+    /// The horizontal half-view as a slope: x/z at the image's nearer side edge.
+    view_slope: f64,
     /// Obstacles seen in recent frames, in the newest frame's camera frame.
     memory: ObstacleMemory,
     /// The pixels of each frame the memory remembers.
@@ -583,6 +638,15 @@ impl Planner {
             stack: Vec::new(),
             previous_frd: [0.0; 3],
             earlier_frd: [0.0; 3],
+            previous_yaw_radps: 0.0,
+            earlier_yaw_radps: 0.0,
+            modelled_yaw_radps: 0.0,
+            heading_rad: 0.0,
+            // A principal point outside the image leaves one side no view at all.
+            view_slope: ((intrinsics.cx_px + 0.5)
+                .min(intrinsics.width_px as f64 - 0.5 - intrinsics.cx_px)
+                / intrinsics.fx_px)
+                .max(0.0),
             memory: ObstacleMemory::default(),
             memory_grid: SampleGrid::new(intrinsics.width_px, intrinsics.height_px),
             odometry: Odometry::default(),
@@ -602,12 +666,22 @@ impl Planner {
     }
 
     /// Forgets the smoothing and rate-limit state, so the next command ramps up from hover,
-    /// and the remembered obstacles, whose dead reckoning a fail-safe hold interrupts.
+    /// and the remembered obstacles, whose dead reckoning a fail-safe hold interrupts. The
+    /// heading is kept: a hold commands no turn.
     pub fn reset(&mut self) {
         self.previous_frd = [0.0; 3];
         self.earlier_frd = [0.0; 3];
+        self.previous_yaw_radps = 0.0;
+        self.earlier_yaw_radps = 0.0;
+        self.modelled_yaw_radps = 0.0;
         self.memory.clear();
         self.odometry.clear();
+    }
+
+    /// How far the nose has turned right of the start heading, by the planner's model of its
+    /// own turn commands, rad.
+    pub fn heading_rad(&self) -> f64 {
+        self.heading_rad
     }
 
     /// The estimated velocity error, true minus modelled (right, forward), m/s: zero unless
@@ -642,19 +716,22 @@ impl Planner {
             }
             PlannerInput::Foreground(mask) => self.check_size("foreground", mask.dim())?,
         }
-        let moved_m = self.dead_reckon(input, f64::from(dt_s));
-        let lateral_limits_mps = self.recall(input, moved_m, f64::from(dt_s));
+        let turned_rad = self.turn(f64::from(dt_s));
+        let moved_m = self.dead_reckon(input, turned_rad, f64::from(dt_s));
+        let lateral_limits_mps = self.recall(input, moved_m, turned_rad, f64::from(dt_s));
         let mut scene = match input {
             PlannerInput::Depth(map) => self.depth_scene(map),
             PlannerInput::Foreground(mask) => self.foreground_scene(&mask),
         };
         scene.lateral_limits_mps = lateral_limits_mps;
         let target = self.target(&scene);
+        let yaw_target = self.yaw_rate_toward(target);
         let command = self.smooth_and_limit(target, f64::from(dt_s));
+        let yaw_command = self.smooth_yaw_rate(yaw_target, f64::from(dt_s));
         let pixels = self.intrinsics.width_px * self.intrinsics.height_px;
         Ok(Plan {
-            command: VelocityCommand::from_frd(command),
-            target: VelocityCommand::from_frd(target),
+            command: VelocityCommand::from_frd(command, yaw_command),
+            target: VelocityCommand::from_frd(target, yaw_target),
             foreground_fraction: (scene.foreground_pixels as f64 / pixels as f64) as f32,
             central_foreground_fraction: self.central_fraction(scene.central_pixels) as f32,
             nearest_foreground_m: scene.nearest_m.map(|z| z as f32),
@@ -696,11 +773,30 @@ impl Planner {
         (right / config.max_lateral_mps).max(down / config.max_vertical_mps)
     }
 
+    /// How far the vehicle turned right since the last frame, rad: the modelled response to
+    /// the turn command before the last one for [`COMMAND_LATENCY_S`] and the last one after.
+    fn turn(&mut self, dt_s: f64) -> f64 {
+        let landed_s = COMMAND_LATENCY_S.min(dt_s);
+        let mut turned_rad = 0.0;
+        for (command_radps, leg_s) in [
+            (self.earlier_yaw_radps, landed_s),
+            (self.previous_yaw_radps, dt_s - landed_s),
+        ] {
+            let before = self.modelled_yaw_radps;
+            let response = 1.0 - (-leg_s / YAW_RESPONSE_TIME_S).exp();
+            self.modelled_yaw_radps += response * (command_radps - before);
+            turned_rad += 0.5 * (before + self.modelled_yaw_radps) * leg_s;
+        }
+        self.heading_rad += turned_rad;
+        turned_rad
+    }
+
     /// How far the vehicle moved since the last frame (camera frame, m), flying the command
     /// before the last one for [`COMMAND_LATENCY_S`] and the last one after: with
     /// `visual_odometry`, the modelled response to them plus the error the frames measure,
-    /// which this depth frame then updates; without, the commands themselves.
-    fn dead_reckon(&mut self, input: PlannerInput<'_>, dt_s: f64) -> [f64; 3] {
+    /// which this depth frame then updates; without, the commands themselves. The camera
+    /// turned right by `turned_rad` over the same time.
+    fn dead_reckon(&mut self, input: PlannerInput<'_>, turned_rad: f64, dt_s: f64) -> [f64; 3] {
         let landed_s = COMMAND_LATENCY_S.min(dt_s);
         let legs = [
             (self.earlier_frd, landed_s),
@@ -712,7 +808,7 @@ impl Planner {
                 std::array::from_fn(|axis| moved_m[axis] + command_mps[axis] * leg_s)
             });
         }
-        let moved_m = self.odometry.advance(&legs);
+        let moved_m = self.odometry.advance(&legs, turned_rad);
         if let PlannerInput::Depth(map) = input {
             let near_m = self.config.odometry_range_m;
             self.odometry.observe(map, &self.intrinsics, near_m, dt_s);
@@ -720,21 +816,28 @@ impl Planner {
         moved_m
     }
 
-    /// Moves the remembered obstacles by `moved` (camera frame, m) over `dt_s`, forgets the
-    /// expired ones and those this frame's samples replace, takes the lateral speed limits
-    /// from the rest, then remembers this frame's near points. Returns the limits (left,
-    /// right), m/s.
-    fn recall(&mut self, input: PlannerInput<'_>, moved: [f64; 3], dt_s: f64) -> (f64, f64) {
+    /// Moves the remembered obstacles by `moved` (camera frame, m) and turns them by
+    /// `turned_rad` over `dt_s`, forgets the expired ones and those this frame's samples
+    /// replace, takes the lateral speed limits from the rest, then remembers this frame's
+    /// near points. Returns the limits (left, right), m/s.
+    fn recall(
+        &mut self,
+        input: PlannerInput<'_>,
+        moved: [f64; 3],
+        turned_rad: f64,
+        dt_s: f64,
+    ) -> (f64, f64) {
         let config = &self.config;
         if config.memory_s == 0.0 {
             return (f64::INFINITY, f64::INFINITY);
         }
         let (intrinsics, grid) = (&self.intrinsics, &self.memory_grid);
-        self.memory.advance(moved, dt_s, config.memory_s, |point| {
-            intrinsics
-                .project(point)
-                .is_some_and(|pixel| grid.spans(pixel))
-        });
+        self.memory
+            .advance(moved, turned_rad, dt_s, config.memory_s, |point| {
+                intrinsics
+                    .project(point)
+                    .is_some_and(|pixel| grid.spans(pixel))
+            });
         // Braked, a face ahead stays ahead: only what the vehicle is flying toward, or what
         // its body sweeps, can come beside it while it moves sideways.
         let ahead_m = (self.previous_frd[0].max(0.0) * SIDE_LOOKAHEAD_S).max(SIDE_SWEEP_AHEAD_M);
@@ -964,6 +1067,7 @@ impl Planner {
     /// velocity error while flying forward.
     fn target(&self, scene: &Scene) -> [f64; 3] {
         let [forward_mps, right_mps, down_mps] = self.view_target(scene);
+        let right_mps = self.within_view(forward_mps, right_mps);
         let (forward_mps, right_mps) =
             self.beside_remembered(forward_mps, right_mps, scene.lateral_limits_mps);
         // Braked, the vehicle sweeps no new space ahead, and the drift is what slides it off
@@ -1002,7 +1106,35 @@ impl Planner {
         }
     }
 
-    /// [`Self::target`] from this frame's view alone.
+    /// A vehicle that turns to look moves sideways only as fast as its view has covered the
+    /// way: at most the forward speed times the half-view's slope, plus
+    /// [`WEAK_DODGE_SHARE`] of `max_lateral_mps`, so that a braked one still edges aside
+    /// while it turns. One that never turns keeps `right_mps`.
+    fn within_view(&self, forward_mps: f64, right_mps: f64) -> f64 {
+        let config = &self.config;
+        if config.yaw_gain_per_s == 0.0 {
+            return right_mps;
+        }
+        let reach_mps =
+            forward_mps.max(0.0) * self.view_slope + WEAK_DODGE_SHARE * config.max_lateral_mps;
+        right_mps.clamp(-reach_mps, reach_mps)
+    }
+
+    /// The turn rate that brings the nose onto the direction of `target` (FRD m/s), rad/s:
+    /// `yaw_gain_per_s` per radian between them, within `max_yaw_rate_radps`, fading out
+    /// below [`WEAK_DODGE_SHARE`] of `max_lateral_mps`, where a hover's direction means
+    /// nothing.
+    fn yaw_rate_toward(&self, [forward_mps, right_mps, _]: [f64; 3]) -> f64 {
+        let config = &self.config;
+        let fade =
+            (forward_mps.hypot(right_mps) / (WEAK_DODGE_SHARE * config.max_lateral_mps)).min(1.0);
+        let off_nose_rad = right_mps.atan2(forward_mps.max(0.0));
+        (config.yaw_gain_per_s * off_nose_rad * fade)
+            .clamp(-config.max_yaw_rate_radps, config.max_yaw_rate_radps)
+    }
+
+    /// [`Self::target`] from this frame's view alone. The cruise pulls along the course, the
+    /// start heading, which lies `heading_rad` to the left of the nose.
     fn view_target(&self, scene: &Scene) -> [f64; 3] {
         let config = &self.config;
         let pixels = (self.intrinsics.width_px * self.intrinsics.height_px) as f64;
@@ -1011,31 +1143,29 @@ impl Planner {
         } else {
             0.0
         };
-        let forward_mps = if scene.brake {
+        let cruise_mps = if scene.brake {
             0.0
         } else {
             config.forward_speed_mps * (1.0 - (1.0 - config.blocked_speed_fraction) * central)
         };
+        let (sin, cos) = self.heading_rad.sin_cos();
+        let (forward_mps, pull_right_mps) = ((cruise_mps * cos).max(0.0), -cruise_mps * sin);
         let speck = config.min_foreground_fraction;
         if (scene.foreground_pixels as f64 / pixels) < speck || scene.foreground_pixels == 0 {
-            return [forward_mps, 0.0, 0.0];
+            return [forward_mps, pull_right_mps, 0.0];
         }
         let share = self.limit_share(scene.dodge);
         let scale = if share > 1.0 { share.recip() } else { 1.0 };
         let [right, down] = scene.dodge.map(|d| d * config.forward_speed_mps * scale);
-        [forward_mps, right, down]
+        [forward_mps, pull_right_mps + right, down]
     }
 
     /// First-order low-pass toward `target`, then at most `max_accel_mps2 · dt_s` of change
     /// (as a vector). Both move along the segment from the last command toward the target,
     /// so the result stays inside the limits the target respects.
     fn smooth_and_limit(&mut self, target: [f64; 3], dt_s: f64) -> [f64; 3] {
+        let alpha = self.low_pass_share(dt_s);
         let config = &self.config;
-        let alpha = if config.smoothing_time_s > 0.0 {
-            1.0 - (-dt_s / config.smoothing_time_s).exp()
-        } else {
-            1.0
-        };
         let previous = self.previous_frd;
         let step: [f64; 3] = std::array::from_fn(|i| alpha * (target[i] - previous[i]));
         let norm = step.iter().map(|s| s * s).sum::<f64>().sqrt();
@@ -1048,6 +1178,26 @@ impl Planner {
         let command = std::array::from_fn(|i| previous[i] + step[i] * shrink);
         self.earlier_frd = self.previous_frd;
         self.previous_frd = command;
+        command
+    }
+
+    /// How far the low-pass moves toward its target over `dt_s`, [0, 1].
+    fn low_pass_share(&self, dt_s: f64) -> f64 {
+        let smoothing_s = self.config.smoothing_time_s;
+        if smoothing_s > 0.0 {
+            1.0 - (-dt_s / smoothing_s).exp()
+        } else {
+            1.0
+        }
+    }
+
+    /// The same low-pass as [`Self::smooth_and_limit`] toward the turn rate `target_radps`;
+    /// the autopilot limits its angular acceleration itself.
+    fn smooth_yaw_rate(&mut self, target_radps: f64, dt_s: f64) -> f64 {
+        let alpha = self.low_pass_share(dt_s);
+        let command = self.previous_yaw_radps + alpha * (target_radps - self.previous_yaw_radps);
+        self.earlier_yaw_radps = self.previous_yaw_radps;
+        self.previous_yaw_radps = command;
         command
     }
 }

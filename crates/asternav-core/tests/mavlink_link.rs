@@ -196,6 +196,7 @@ fn flies_setpoints_only_while_armed_in_guided_and_notices_a_lost_autopilot() {
         forward_mps: 1.5,
         right_mps: -0.25,
         down_mps: 0.5,
+        yaw_rate_radps: -0.75,
     };
     let sent_at = Instant::now();
     assert!(link.send_velocity(velocity).unwrap());
@@ -207,8 +208,11 @@ fn flies_setpoints_only_while_armed_in_guided_and_notices_a_lost_autopilot() {
         setpoint.coordinate_frame as u8, 9,
         "MAV_FRAME_BODY_OFFSET_NED"
     );
-    assert_eq!(setpoint.type_mask.bits(), 3527);
+    // Bits 0-2 (position), 6-8 (acceleration) and 10 (yaw) ignore; velocity and bit 11's
+    // yaw rate are flown: 0b0101_1100_0111.
+    assert_eq!(setpoint.type_mask.bits(), 1479);
     assert_eq!((setpoint.vx, setpoint.vy, setpoint.vz), (1.5, -0.25, 0.5));
+    assert_eq!(setpoint.yaw_rate, -0.75);
     assert_eq!((setpoint.x, setpoint.y, setpoint.z), (0.0, 0.0, 0.0));
     assert_eq!(
         (setpoint.target_system, setpoint.target_component),

@@ -43,6 +43,7 @@ class Setpoint:
     vx_mps: float
     vy_mps: float
     vz_mps: float
+    yaw_rate_radps: float
 
 
 @dataclass(frozen=True)
@@ -234,6 +235,7 @@ class FakeAutopilot:
                         vx_mps=message.vx,
                         vy_mps=message.vy,
                         vz_mps=message.vz,
+                        yaw_rate_radps=message.yaw_rate,
                     )
                 )
             elif kind == "HEARTBEAT":

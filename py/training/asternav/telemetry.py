@@ -200,6 +200,7 @@ _SCHEMAS: dict[str, Mapping[str, Any]] = {
         "forward_mps": float,
         "right_mps": float,
         "down_mps": float,
+        "yaw_rate_radps": float,
         "hold": bool,
         "sent": bool,
     },

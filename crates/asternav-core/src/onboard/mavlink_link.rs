@@ -46,9 +46,9 @@ pub const OBSTACLE_SECTORS: usize = 72;
 /// `OBSTACLE_DISTANCE` value for "unknown / not used" (MAVLink spec: `UINT16_MAX`).
 pub const OBSTACLE_UNKNOWN_CM: u16 = u16::MAX;
 
-/// `SET_POSITION_TARGET_LOCAL_NED` type mask that ignores position, acceleration, yaw and yaw
-/// rate: ArduPilot Copter then flies the velocity alone.
-pub const VELOCITY_ONLY_TYPE_MASK: u16 = 0x0DC7;
+/// `SET_POSITION_TARGET_LOCAL_NED` type mask that ignores position, acceleration and yaw:
+/// ArduPilot Copter then flies the velocity and turns at the yaw rate.
+pub const VELOCITY_AND_YAW_RATE_TYPE_MASK: u16 = 0x05C7;
 
 /// `MAV_FRAME_BODY_OFFSET_NED` (9): ArduCopter rotates the velocity by the vehicle's yaw, so
 /// vx is forward and vy right whatever the heading. MAVLink deprecates it for `BODY_FRD`, but
@@ -1009,8 +1009,9 @@ impl MavlinkLink {
     }
 
     /// Sends `SET_POSITION_TARGET_LOCAL_NED` in `MAV_FRAME_BODY_OFFSET_NED` with type mask
-    /// [`VELOCITY_ONLY_TYPE_MASK`]: vx = forward, vy = right, vz = down. ArduPilot stops the
-    /// vehicle 3 s after the last setpoint, so call it every control tick.
+    /// [`VELOCITY_AND_YAW_RATE_TYPE_MASK`]: vx = forward, vy = right, vz = down, and
+    /// `yaw_rate` (rad/s, positive turns the nose right). ArduPilot stops the vehicle 3 s
+    /// after the last setpoint, so call it every control tick.
     ///
     /// Returns `Ok(false)` without sending unless [`AutopilotStatus::accepts_setpoints`].
     ///
@@ -1022,6 +1023,7 @@ impl MavlinkLink {
             ("forward_mps", velocity.forward_mps),
             ("right_mps", velocity.right_mps),
             ("down_mps", velocity.down_mps),
+            ("yaw_rate_radps", velocity.yaw_rate_radps),
         ];
         if let Some((name, value)) = components.iter().find(|(_, value)| !value.is_finite()) {
             return Err(MavlinkError::InvalidArgument {
@@ -1038,10 +1040,13 @@ impl MavlinkLink {
             target_system: status.system_id,
             target_component: status.component_id,
             coordinate_frame: SETPOINT_FRAME,
-            type_mask: apm::PositionTargetTypemask::from_bits_retain(VELOCITY_ONLY_TYPE_MASK),
+            type_mask: apm::PositionTargetTypemask::from_bits_retain(
+                VELOCITY_AND_YAW_RATE_TYPE_MASK,
+            ),
             vx: velocity.forward_mps,
             vy: velocity.right_mps,
             vz: velocity.down_mps,
+            yaw_rate: velocity.yaw_rate_radps,
             ..apm::SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT
         };
         self.send(&apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(setpoint))?;
@@ -1056,11 +1061,7 @@ impl MavlinkLink {
     /// # Errors
     /// [`MavlinkError::Io`] when the write fails.
     pub fn send_hold(&self) -> Result<bool, MavlinkError> {
-        self.send_velocity(VelocityCommand {
-            forward_mps: 0.0,
-            right_mps: 0.0,
-            down_mps: 0.0,
-        })
+        self.send_velocity(VelocityCommand::HOLD)
     }
 
     /// Sends `OBSTACLE_DISTANCE` (body FRD frame, sensor type unknown) for ArduPilot's

@@ -639,6 +639,7 @@ impl ControlStage {
             forward_mps: command.forward_mps,
             right_mps: command.right_mps,
             down_mps: command.down_mps,
+            yaw_rate_radps: command.yaw_rate_radps,
             hold: failsafe.is_some(),
             sent,
         };

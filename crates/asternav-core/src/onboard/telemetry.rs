@@ -141,6 +141,8 @@ pub struct CommandReport {
     pub right_mps: f32,
     /// Body-frame velocity down, m/s.
     pub down_mps: f32,
+    /// Turn rate about body down, rad/s (positive: the nose turns right).
+    pub yaw_rate_radps: f32,
     /// It is the fail-safe's zero velocity.
     pub hold: bool,
     /// It went out on MAVLink (armed, GUIDED and the link alive).

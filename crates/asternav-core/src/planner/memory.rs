@@ -25,6 +25,8 @@
 use std::collections::VecDeque;
 use std::ops::RangeInclusive;
 
+use super::turned_right;
+
 /// How far ahead, in seconds at the current forward speed, a remembered point still counts
 /// as beside the vehicle: one that near is reached before a sidestep could be undone.
 pub const SIDE_LOOKAHEAD_S: f64 = 1.0;
@@ -136,12 +138,14 @@ impl ObstacleMemory {
         self.points.is_empty()
     }
 
-    /// The vehicle moved by `displacement_m` (camera frame) over `dt_s`: every point moves
-    /// the other way and ages. Points older than `keep_s`, and points for which
-    /// `replaced(position)` holds (the new frame's samples stand for them), are forgotten.
+    /// The vehicle moved by `displacement_m` (camera frame) and then turned right by
+    /// `turned_rad` over `dt_s`: every point moves and turns the other way and ages. Points
+    /// older than `keep_s`, and points for which `replaced(position)` holds (the new frame's
+    /// samples stand for them), are forgotten.
     pub fn advance(
         &mut self,
         displacement_m: [f64; 3],
+        turned_rad: f64,
         dt_s: f64,
         keep_s: f64,
         replaced: impl Fn([f64; 3]) -> bool,
@@ -149,6 +153,9 @@ impl ObstacleMemory {
         self.points.retain_mut(|point| {
             for (coordinate, moved) in point.position_m.iter_mut().zip(displacement_m) {
                 *coordinate -= moved;
+            }
+            if turned_rad != 0.0 {
+                point.position_m = turned_right(point.position_m, turned_rad);
             }
             point.age_s += dt_s;
             point.age_s <= keep_s && !replaced(point.position_m)
@@ -217,7 +224,7 @@ mod tests {
         memory.remember([0.4, 0.0, 1.0]);
         // 0.5 m/s forward and 0.1 m/s right for 1 s, in eight steps (binary-exact times).
         for _ in 0..8 {
-            memory.advance([0.0125, 0.0, 0.0625], 0.125, 3.0, never);
+            memory.advance([0.0125, 0.0, 0.0625], 0.0, 0.125, 3.0, never);
         }
         let gaps = memory.side_gaps(0.3, 1.0);
         assert!((gaps.right_m - 0.3).abs() < 1e-9, "{gaps:?}");
@@ -225,11 +232,31 @@ mod tests {
         // The point is now 0.5 m ahead, beyond a 0.4 m look-ahead.
         assert_eq!(memory.side_gaps(0.3, 0.4).right_m, f64::INFINITY);
         for _ in 0..16 {
-            memory.advance([0.0; 3], 0.125, 3.0, never);
+            memory.advance([0.0; 3], 0.0, 0.125, 3.0, never);
         }
         assert_eq!(memory.len(), 1, "3.0 s old is still kept");
-        memory.advance([0.0; 3], 0.125, 3.0, never);
+        memory.advance([0.0; 3], 0.0, 0.125, 3.0, never);
         assert!(memory.is_empty(), "older than keep_s is forgotten");
+    }
+
+    #[test]
+    fn a_turn_to_the_right_swings_remembered_points_to_the_left() {
+        let mut memory = ObstacleMemory::default();
+        memory.remember([0.5, 0.0, 1.5]);
+        // 0.5 m forward, then a quarter turn right: the point 1 m ahead and 0.5 m right now
+        // lies 1 m to the left and 0.5 m ahead.
+        memory.advance(
+            [0.0, 0.0, 0.5],
+            std::f64::consts::FRAC_PI_2,
+            0.125,
+            3.0,
+            never,
+        );
+        let [x, y, z] = memory.points[0].position_m;
+        assert!((x + 1.0).abs() < 1e-12 && y == 0.0 && (z - 0.5).abs() < 1e-12);
+        let gaps = memory.side_gaps(0.3, 1.0);
+        assert!((gaps.left_m - 1.0).abs() < 1e-9, "{gaps:?}");
+        assert_eq!(gaps.right_m, f64::INFINITY);
     }
 
     #[test]
@@ -258,7 +285,7 @@ mod tests {
         memory.remember([0.1, 0.0, 1.0]);
         memory.remember([0.5, 0.0, 1.0]);
         // A view of ±11°: x/z within ±0.19.
-        memory.advance([0.0; 3], 0.05, 3.0, |[x, _, z]| {
+        memory.advance([0.0; 3], 0.0, 0.05, 3.0, |[x, _, z]| {
             z > 0.0 && (x / z).abs() < 0.19
         });
         assert_eq!(memory.len(), 1);

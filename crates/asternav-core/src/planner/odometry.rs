@@ -25,7 +25,7 @@
 
 use std::collections::VecDeque;
 
-use super::Intrinsics;
+use super::{Intrinsics, turned_right};
 use crate::depth::DepthMap;
 
 /// Time constant of the autopilot's velocity response the commands are modelled with, s
@@ -84,11 +84,10 @@ struct KeyPoint {
     interior: bool,
 }
 
-/// One past frame: its near points and the modelled motion since.
+/// One past frame's near points, moved and turned since by the modelled motion.
 #[derive(Debug, Clone)]
 struct Keyframe {
     points: Vec<KeyPoint>,
-    moved_m: [f64; 3],
     age_s: f64,
 }
 
@@ -127,10 +126,12 @@ impl Odometry {
         self.error_mps
     }
 
-    /// The vehicle held each command (camera frame, m/s) for its time (s), in turn:
-    /// advances the modelled response through them and returns the estimated true
-    /// displacement (camera frame, m), the modelled one plus the error.
-    pub fn advance(&mut self, legs: &[([f64; 3], f64)]) -> [f64; 3] {
+    /// The vehicle held each command (camera frame, m/s) for its time (s), in turn, and then
+    /// stood turned right by `turned_rad`: advances the modelled response through them and
+    /// returns the estimated true displacement (camera frame before the turn, m), the
+    /// modelled one plus the error. The modelled velocity and the error are held by the
+    /// autopilot and the drift in the world, so they turn with the past frames' points.
+    pub fn advance(&mut self, legs: &[([f64; 3], f64)], turned_rad: f64) -> [f64; 3] {
         let mut moved_m = [0.0; 3];
         let mut dt_s = 0.0;
         for &(command_mps, leg_s) in legs {
@@ -143,17 +144,26 @@ impl Odometry {
             dt_s += leg_s;
         }
         for keyframe in &mut self.keyframes {
-            for (total, step) in keyframe.moved_m.iter_mut().zip(moved_m) {
-                *total += step;
+            for point in &mut keyframe.points {
+                let [x, y, z] = point.position_m;
+                point.position_m =
+                    turned_right([x - moved_m[0], y - moved_m[1], z - moved_m[2]], turned_rad);
             }
             keyframe.age_s += dt_s;
         }
         let [right_mps, forward_mps] = self.error_mps;
-        [
+        let true_moved_m = [
             moved_m[0] + right_mps * dt_s,
             moved_m[1],
             moved_m[2] + forward_mps * dt_s,
-        ]
+        ];
+        if turned_rad != 0.0 {
+            self.modelled_mps = turned_right(self.modelled_mps, turned_rad);
+            let [right_mps, _, forward_mps] =
+                turned_right([right_mps, 0.0, forward_mps], turned_rad);
+            self.error_mps = [right_mps, forward_mps];
+        }
+        true_moved_m
     }
 
     /// A new depth frame (`intrinsics` its camera), `dt_s` after the last: measures the
@@ -195,7 +205,6 @@ impl Odometry {
         }
         self.keyframes.push_back(Keyframe {
             points: key_points(map, intrinsics, near_m),
-            moved_m: [0.0; 3],
             age_s: 0.0,
         });
     }
@@ -245,13 +254,11 @@ fn align(
     intrinsics: &Intrinsics,
     depth_at: &impl Fn([f64; 3]) -> Option<Option<f64>>,
 ) -> [Option<f64>; 2] {
-    let [moved_x, moved_y, moved_z] = keyframe.moved_m;
     // Only points that stay in the image whatever the shift searched count: a shift must
     // not win by pushing badly fitting points out of the view.
     let limit_m = MAX_ERROR_MPS * keyframe.age_s;
     let stays_in_view = |point: &&KeyPoint| {
         let [x, y, z] = point.position_m;
-        let [x, y, z] = [x - moved_x, y - moved_y, z - moved_z];
         if z <= limit_m {
             return false;
         }
@@ -284,7 +291,7 @@ fn align(
         let (mut lateral, mut forward) = (0.0, 0.0);
         for point in points {
             let [x, y, z] = point.position_m;
-            let seen_at = [x - moved_x - right_m, y - moved_y, z - moved_z - forward_m];
+            let seen_at = [x - right_m, y, z - forward_m];
             let cost = depth_at(seen_at).flatten().map_or(1.0, |depth_m| {
                 let miss = (depth_m - seen_at[2]) / INLIER_M;
                 (miss * miss).min(1.0)
@@ -406,7 +413,7 @@ pub(super) mod tests {
         let command = [0.0, 0.0, 0.5];
         let mut modelled_mps = [0.0f64; 2];
         for _ in 0..50 {
-            let moved_m = odometry.advance(&[(command, dt_s)]);
+            let moved_m = odometry.advance(&[(command, dt_s)], 0.0);
             assert!(moved_m.iter().all(|m| m.is_finite()));
             let response = 1.0 - (-dt_s / RESPONSE_TIME_S).exp();
             let before = modelled_mps;
@@ -448,7 +455,7 @@ pub(super) mod tests {
         let mut modelled_mps = 0.0f64;
         let mut travelled_m = 0.0;
         for _ in 0..40 {
-            odometry.advance(&[([0.0, 0.0, 0.5], dt_s)]);
+            odometry.advance(&[([0.0, 0.0, 0.5], dt_s)], 0.0);
             let before = modelled_mps;
             modelled_mps += (1.0 - (-dt_s / RESPONSE_TIME_S).exp()) * (0.5 - modelled_mps);
             travelled_m += 0.5 * (before + modelled_mps) * dt_s + error_mps[1] * dt_s;
@@ -463,7 +470,7 @@ pub(super) mod tests {
         // Open space: no return anywhere. Unmeasured, the estimate fades with the error's
         // correlation time.
         for _ in 0..80 {
-            odometry.advance(&[([0.0, 0.0, 0.5], dt_s)]);
+            odometry.advance(&[([0.0, 0.0, 0.5], dt_s)], 0.0);
             odometry.observe(
                 &DepthMap::zeros(SIZE_PX.1, SIZE_PX.0),
                 &intrinsics(),
@@ -480,15 +487,20 @@ pub(super) mod tests {
 
     /// Flies a planner `steps` frames toward `poles` (camera-frame (x, z) centres at the
     /// start). The vehicle flies each command a frame late, as the simulator's loop does,
-    /// through the modelled response, and drifts right at `drift_mps`. Returns the planner
-    /// and each frame's command (right, forward) and lateral error estimate.
+    /// through the modelled response, and drifts right at `drift_mps`; it never turns, so
+    /// neither may the planner. Returns the planner and each frame's command (right,
+    /// forward) and lateral error estimate.
     fn fly_planner(
-        config: crate::planner::PlannerConfig,
+        config: &crate::planner::PlannerConfig,
         poles: &[[f64; 2]],
         drift_mps: f64,
         steps: usize,
     ) -> (crate::planner::Planner, Vec<[f64; 2]>, Vec<f64>) {
-        use crate::planner::{Planner, PlannerInput};
+        use crate::planner::{Planner, PlannerConfig, PlannerInput};
+        let config = PlannerConfig {
+            yaw_gain_per_s: 0.0,
+            ..config.clone()
+        };
         let mut planner = Planner::new(config, intrinsics()).unwrap();
         let dt_s = 0.05;
         let (mut flown, mut landing) = ([0.0f64; 2], [0.0f64; 2]);
@@ -536,7 +548,7 @@ pub(super) mod tests {
                 ..PlannerConfig::default()
             };
             let poles = [[0.25, 2.3], [-0.3, 2.6]];
-            let (planner, commands, _) = fly_planner(config, &poles, drift_mps, 40);
+            let (planner, commands, _) = fly_planner(&config, &poles, drift_mps, 40);
             let [right_mps, forward_mps] = commands[commands.len() - 1];
             if visual_odometry {
                 assert!((right_mps + drift_mps).abs() < 0.015, "{right_mps}");
@@ -560,7 +572,7 @@ pub(super) mod tests {
             ..crate::planner::PlannerConfig::default()
         };
         let poles = [[0.2, 2.2], [-0.25, 2.4]];
-        let (_, commands, errors) = fly_planner(config, &poles, 0.0, 40);
+        let (_, commands, errors) = fly_planner(&config, &poles, 0.0, 40);
         let dodge_mps = commands.iter().map(|c| c[0].abs()).fold(0.0, f64::max);
         assert!(dodge_mps > 0.1, "{dodge_mps}");
         let worst_mps = errors.iter().map(|e| e.abs()).fold(0.0, f64::max);

@@ -40,6 +40,8 @@ prop_compose! {
         side_clearance_m in closed(0.0, 5.0),
         visual_odometry in any::<bool>(),
         odometry_range_m in open_closed(0.0, 20.0),
+        yaw_gain_per_s in prop_oneof![Just(0.0), closed(0.0, 20.0)],
+        max_yaw_rate_radps in open_closed(0.0, 10.0),
     ) -> PlannerConfig {
         PlannerConfig {
             forward_speed_mps,
@@ -61,6 +63,8 @@ prop_compose! {
             side_clearance_m,
             visual_odometry,
             odometry_range_m,
+            yaw_gain_per_s,
+            max_yaw_rate_radps,
         }
     }
 }
@@ -144,6 +148,10 @@ fn check_limits(config: &PlannerConfig, command: VelocityCommand) -> Result<(), 
         within(command.down_mps, config.max_vertical_mps),
         "{command:?}"
     );
+    prop_assert!(
+        within(command.yaw_rate_radps, config.max_yaw_rate_radps),
+        "{command:?}"
+    );
     prop_assert!(command.forward_mps >= 0.0, "{command:?}");
     prop_assert!(
         within(command.forward_mps, config.forward_speed_mps),
@@ -218,10 +226,11 @@ impl Side {
 }
 
 /// A planner for the one-sided properties: a centred camera of `width × height` px and focal
-/// length `focal_px`, with the obstacle memory and the visual odometry off: a remembered
-/// obstacle inside the side clearance rightly sends the vehicle away from it, and the course
-/// hold rightly steers against a measured motion error, whatever the view holds (their own
-/// tests cover both). Returns the config it runs.
+/// length `focal_px`, with the obstacle memory, the visual odometry and the turning off: a
+/// remembered obstacle inside the side clearance rightly sends the vehicle away from it, the
+/// course hold rightly steers against a measured motion error, and a turned vehicle is
+/// rightly pulled back toward its course, whatever the view holds (their own tests cover
+/// all three). Returns the config it runs.
 fn one_sided_planner(
     config: &PlannerConfig,
     width: usize,
@@ -239,6 +248,7 @@ fn one_sided_planner(
     let config = PlannerConfig {
         memory_s: 0.0,
         visual_odometry: false,
+        yaw_gain_per_s: 0.0,
         ..config.clone()
     };
     let planner = Planner::new(config.clone(), intrinsics).unwrap();

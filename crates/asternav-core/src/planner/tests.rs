@@ -82,11 +82,17 @@ fn bad_intrinsics_are_named() {
     assert!(err.to_string().contains("width_px"), "{err}");
 }
 
-#[test]
-fn obstacle_on_the_left_half_is_dodged_right_by_the_hand_computed_amount() {
+fn left_half_at_1_2_m() -> DepthMap {
     let mut depth = open_scene();
     depth.slice_mut(s![.., ..32]).fill(1.2);
-    let plan = plan_depth(&depth_map(depth, 0.0));
+    depth_map(depth, 0.0)
+}
+
+#[test]
+fn obstacle_on_the_left_half_is_dodged_right_by_the_hand_computed_amount() {
+    // By default the planner never turns: the sidestep is the view's dodge alone.
+    let plan = plan_depth(&left_half_at_1_2_m());
+    assert_eq!(plan.target.yaw_rate_radps, 0.0);
     // Per row Σ_{u<32} (31.5 − u)/100 = 5.12; 48 rows at 1/1.2² over 3072 px, times the
     // gain 20 and the cruise 0.5 m/s: 0.5555… m/s.
     let right = 5.12 * 48.0 / 1.44 / 3072.0 * 20.0 * 0.5;
@@ -102,6 +108,65 @@ fn obstacle_on_the_left_half_is_dodged_right_by_the_hand_computed_amount() {
     assert!(close(plan.foreground_fraction, 0.5, 1e-6));
     assert_eq!(plan.nearest_foreground_m, Some(1.2));
     assert!(plan.command.right_mps > 0.0);
+}
+
+#[test]
+fn a_turning_planner_sidesteps_only_as_far_as_its_view_reaches_and_turns_toward_it() {
+    let map = left_half_at_1_2_m();
+    let forward: f64 = 0.5 * (1.0 - 0.75 * 0.5);
+    // The half-view's slope is 32/100: 0.3125 m/s forward covers 0.1 m/s of sidestep, and
+    // a tenth of the 1 m/s lateral limit is allowed on top.
+    let reach = forward * 0.32 + 0.1;
+    for (gain, yaw_rate) in [(1.0, (reach / forward).atan()), (2.0, 1.0)] {
+        let config = PlannerConfig {
+            yaw_gain_per_s: gain,
+            ..PlannerConfig::default()
+        };
+        let mut planner = Planner::new(config, intrinsics()).unwrap();
+        let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+        assert!(close(plan.target.right_mps, reach, 1e-6), "{plan:?}");
+        assert!(close(plan.target.forward_mps, forward, 1e-6), "{plan:?}");
+        // Gain × the angle off the nose, within the 1 rad/s limit.
+        assert!(
+            close(plan.target.yaw_rate_radps, yaw_rate, 1e-6),
+            "{plan:?}"
+        );
+        assert!(plan.command.yaw_rate_radps > 0.0, "{plan:?}");
+    }
+}
+
+#[test]
+fn a_turned_planner_in_open_space_turns_back_onto_its_course() {
+    let map = depth_map(open_scene(), 0.05);
+    let config = PlannerConfig {
+        yaw_gain_per_s: 2.0,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    planner.heading_rad = 0.3;
+    let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    // The cruise pulls along the course, 0.3 rad left of the nose, and the nose follows at
+    // 2/s per radian.
+    assert!(
+        close(plan.target.forward_mps, 0.5 * 0.3_f64.cos(), 1e-6),
+        "{plan:?}"
+    );
+    assert!(
+        close(plan.target.right_mps, -0.5 * 0.3_f64.sin(), 1e-6),
+        "{plan:?}"
+    );
+    assert!(close(plan.target.yaw_rate_radps, -0.6, 1e-6), "{plan:?}");
+    let mut plan = plan;
+    for _ in 0..200 {
+        plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    }
+    assert!(
+        planner.heading_rad().abs() < 1e-3,
+        "{}",
+        planner.heading_rad()
+    );
+    assert!(plan.command.right_mps.abs() < 1e-3, "{plan:?}");
+    assert!(close(plan.command.forward_mps, 0.5, 1e-3), "{plan:?}");
 }
 
 #[test]
@@ -579,7 +644,8 @@ fn foreground_mode_flies_on_when_the_centre_is_clear_and_slides_when_all_is_bloc
         VelocityCommand {
             forward_mps: 0.5,
             right_mps: 0.0,
-            down_mps: 0.0
+            down_mps: 0.0,
+            yaw_rate_radps: 0.0,
         }
     );
     // No free region anywhere: stop rather than creep on at blocked_speed_fraction, and
@@ -588,6 +654,7 @@ fn foreground_mode_flies_on_when_the_centre_is_clear_and_slides_when_all_is_bloc
         forward_mps: 0.0,
         right_mps: 0.1,
         down_mps: 0.0,
+        yaw_rate_radps: 0.0,
     };
     let mut blocked = Array2::from_elem((48, 64), true);
     let plan = plan_mask(PlannerConfig::default(), &blocked);
@@ -957,4 +1024,14 @@ fn braked_beside_a_remembered_trunk_the_planner_does_not_sidestep_into_it() {
     let braked = planner.plan(PlannerInput::Depth(&face), 0.05).unwrap();
     assert_eq!(braked.target.forward_mps, 0.0, "{braked:?}");
     assert!(close(braked.target.right_mps, -0.01, 1e-6), "{braked:?}");
+}
+
+#[test]
+fn turning_right_moves_what_was_ahead_to_the_left() {
+    let [x, y, z] = turned_right([0.0, 0.25, 1.0], std::f64::consts::FRAC_PI_2);
+    assert!((x + 1.0).abs() < 1e-12 && y == 0.25 && z.abs() < 1e-12);
+    // 30°: x' = cos 30° − 2 sin 30°, z' = sin 30° + 2 cos 30°.
+    let [x, _, z] = turned_right([1.0, 0.0, 2.0], 30.0_f64.to_radians());
+    assert!((x - (0.75_f64.sqrt() - 1.0)).abs() < 1e-12, "{x}");
+    assert!((z - (0.5 + 3.0_f64.sqrt())).abs() < 1e-12, "{z}");
 }

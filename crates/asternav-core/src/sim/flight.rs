@@ -389,6 +389,7 @@ mod tests {
                 forward_mps: forward,
                 right_mps: right,
                 down_mps: down,
+                yaw_rate_radps: 0.0,
             },
             frames: 0,
             flights: 0,

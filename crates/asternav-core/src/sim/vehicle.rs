@@ -20,8 +20,11 @@
 //! position XY"). So the offset a gust leaves, which the estimator sees, is pulled back,
 //! while the drift, which it does not see, stays.
 //!
-//! The heading stays where the flight starts, as Copter holds it with `WP_YAW_BEHAVIOR = 0`
-//! (deploy/README.md): the planner commands translation only.
+//! The setpoint's yaw rate turns the vehicle through a first-order response
+//! (`yaw_response_time_s`, Copter's attitude input shaping `ATC_INPUT_TC`) whose angular
+//! acceleration is limited (`ATC_ACCEL_Y_MAX`). A body-frame velocity is turned into the
+//! world frame at the heading the setpoint arrives at, as Copter does with
+//! `MAV_FRAME_BODY_OFFSET_NED`, so a turn does not swing a setpoint already given.
 //!
 //! Optionally the autopilot also keeps the vehicle inside a fence along the flight volume's
 //! sides, back and front, as Copter's Simple Avoidance does in GUIDED (`AVOID_ENABLE` with a
@@ -72,6 +75,10 @@ pub struct VehicleParams {
     pub fence_margin_m: f64,
     /// Fastest retreat from inside the margin, m/s (`AVOID_BACKUP_SPD`; 0: none).
     pub fence_backup_mps: f64,
+    /// Time constant of the yaw-rate response, s (`ATC_INPUT_TC` default, 0.15).
+    pub yaw_response_time_s: f64,
+    /// Yaw acceleration limit, rad/s² (`ATC_ACCEL_Y_MAX` default, 27 000 cdeg/s²).
+    pub max_yaw_accel_radps2: f64,
 }
 
 /// Copter's horizontal position gain (`PSC_POSXY_P` default), 1/s: the slope of the stopping
@@ -102,6 +109,8 @@ impl Default for VehicleParams {
             fence: false,
             fence_margin_m: 0.3,
             fence_backup_mps: 0.75,
+            yaw_response_time_s: 0.15,
+            max_yaw_accel_radps2: 270.0_f64.to_radians(),
         }
     }
 }
@@ -117,6 +126,8 @@ impl VehicleParams {
             ("setpoint_timeout_s", self.setpoint_timeout_s),
             ("drift_time_s", self.drift_time_s),
             ("gust_time_s", self.gust_time_s),
+            ("yaw_response_time_s", self.yaw_response_time_s),
+            ("max_yaw_accel_radps2", self.max_yaw_accel_radps2),
         ];
         for (name, value) in positive {
             if !(value.is_finite() && value > 0.0) {
@@ -147,6 +158,8 @@ pub struct Vehicle {
     params: VehicleParams,
     position: Vector3<f64>,
     yaw_rad: f64,
+    /// Turn rate, rad/s counter-clockwise (the world frame's yaw rate).
+    yaw_rate_radps: f64,
     /// What the autopilot believes and tracks.
     tracked: Vector3<f64>,
     accel: Vector3<f64>,
@@ -155,8 +168,9 @@ pub struct Vehicle {
     /// How far the gusts have carried the vehicle off the path its velocity targets trace,
     /// as the estimator sees it; the position loop pulls it back.
     gust_offset: Vector3<f64>,
-    /// The setpoint in the world frame and when it came.
-    setpoint: Option<(Vector3<f64>, f64)>,
+    /// The setpoint's velocity in the world frame, its world-frame yaw rate (rad/s
+    /// counter-clockwise), and when it came.
+    setpoint: Option<(Vector3<f64>, f64, f64)>,
     /// Where the autopilot believes it is: it sees the tracked motion and the gusts, not
     /// the drift.
     estimated_position: Vector3<f64>,
@@ -186,6 +200,7 @@ impl Vehicle {
             params,
             position,
             yaw_rad: start.yaw_rad,
+            yaw_rate_radps: 0.0,
             tracked: Vector3::zeros(),
             accel: Vector3::zeros(),
             drift: Vector3::zeros(),
@@ -215,16 +230,21 @@ impl Vehicle {
             forward * sin - right * cos,
             -f64::from(command.down_mps),
         );
-        self.setpoint = Some((world, self.time_s));
+        // FRD's yaw rate turns the nose right, clockwise seen from above.
+        let yaw_rate_radps = -f64::from(command.yaw_rate_radps);
+        self.setpoint = Some((world, yaw_rate_radps, self.time_s));
     }
 
     /// Advances the vehicle by `dt_s`.
     pub fn step(&mut self, dt_s: f64) {
         let params = self.params;
-        let commanded = match self.setpoint {
-            Some((velocity, at)) if self.time_s - at <= params.setpoint_timeout_s => velocity,
-            _ => Vector3::zeros(),
+        let (commanded, commanded_yaw_rate) = match self.setpoint {
+            Some((velocity, yaw_rate, at)) if self.time_s - at <= params.setpoint_timeout_s => {
+                (velocity, yaw_rate)
+            }
+            _ => (Vector3::zeros(), 0.0),
         };
+        self.turn(commanded_yaw_rate, dt_s);
         let target = self.avoid_fence(commanded, dt_s);
         if target != commanded {
             self.fence_limited_s += dt_s;
@@ -273,6 +293,18 @@ impl Vehicle {
         self.position += self.velocity() * dt_s;
         self.estimated_position += seen * dt_s;
         self.time_s += dt_s;
+    }
+
+    /// Moves the turn rate toward `target_radps` (world frame) over `dt_s` and turns by it.
+    fn turn(&mut self, target_radps: f64, dt_s: f64) {
+        let params = &self.params;
+        let response = 1.0 - (-dt_s / params.yaw_response_time_s).exp();
+        let max_change = params.max_yaw_accel_radps2 * dt_s;
+        let change =
+            (response * (target_radps - self.yaw_rate_radps)).clamp(-max_change, max_change);
+        let before = self.yaw_rate_radps;
+        self.yaw_rate_radps += change;
+        self.yaw_rad += 0.5 * (before + self.yaw_rate_radps) * dt_s;
     }
 
     /// `desired` as Simple Avoidance lets it through the fence, judged at the estimated
@@ -458,6 +490,7 @@ mod tests {
             forward_mps: 1.0,
             right_mps: 0.5,
             down_mps: 0.25,
+            yaw_rate_radps: 0.0,
         };
         for step in 0..2000 {
             if step % 100 == 0 {
@@ -624,6 +657,36 @@ mod tests {
 
     /// Flies `command` for `seconds`, re-sent every 0.1 s, in 5 ms steps; returns the largest
     /// y reached.
+    #[test]
+    fn a_yaw_rate_command_turns_the_nose_right_through_the_response_lag() {
+        let turn = |rate_radps: f32, seconds: f64| {
+            let mut vehicle = Vehicle::new(still(), &start(), &hall(), 0).unwrap();
+            let command = VelocityCommand {
+                yaw_rate_radps: rate_radps,
+                ..VelocityCommand::HOLD
+            };
+            fly_for(&mut vehicle, command, seconds);
+            vehicle.pose().yaw_rad
+        };
+        // 0.5 rad/s right (clockwise, so the world yaw falls), first order with τ = 0.15 s:
+        // after 2 s the heading lags the command by τ, −0.5 · (2 − 0.15 · (1 − e^(−2/0.15))).
+        let lag_s = 0.15 * (1.0 - (-2.0_f64 / 0.15).exp());
+        let expected = -0.5 * (2.0 - lag_s);
+        assert!(
+            (turn(0.5, 2.0) - expected).abs() < 1e-3,
+            "{}",
+            turn(0.5, 2.0)
+        );
+        // 10 rad/s would need 67 rad/s² at first: the 270°/s² limit ramps the rate instead,
+        // turning ½ · 4.712 · 0.1² rad in the first 0.1 s.
+        let ramped = 0.5 * 270.0_f64.to_radians() * 0.01;
+        assert!(
+            (turn(-10.0, 0.1) - ramped).abs() < 1e-4,
+            "{}",
+            turn(-10.0, 0.1)
+        );
+    }
+
     fn fly_for(vehicle: &mut Vehicle, command: VelocityCommand, seconds: f64) -> f64 {
         let mut highest = f64::NEG_INFINITY;
         for step in 0..(seconds / 0.005).round() as usize {
@@ -643,6 +706,7 @@ mod tests {
             forward_mps: 0.5,
             right_mps: -0.5,
             down_mps: 0.0,
+            yaw_rate_radps: 0.0,
         };
         let mut unfenced = Vehicle::new(still(), &start(), &hall(), 0).unwrap();
         assert!(fly_for(&mut unfenced, diagonal, 12.0) > 2.25);

@@ -187,6 +187,7 @@ impl Autopilot {
                             forward_mps: setpoint.vx,
                             right_mps: setpoint.vy,
                             down_mps: setpoint.vz,
+                            yaw_rate_radps: setpoint.yaw_rate,
                         });
                         book.last_accepted = Some(now);
                         book.accepted_total += 1;
