@@ -38,6 +38,11 @@
 //! motion, and while flying forward subtracts the lateral error from its command, so the
 //! vehicle holds the track it can see.
 //!
+//! The nose holds the start heading unless `yaw_gain_per_s` turns it toward the commanded
+//! motion. A turning planner dead-reckons its heading from its own turn commands, pulls
+//! its cruise along the start heading, turns its memory and odometry with the camera, and
+//! moves sideways only as fast as its view covers the way.
+//!
 //! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
 //! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
 //! clamped (keeping its direction), low-pass filtered and rate limited, in that order, so
