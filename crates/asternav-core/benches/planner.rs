@@ -2,7 +2,8 @@
 //! obstacle memory and the visual odometry off: the memory on (the default 3 s), then the
 //! odometry too (the default), on the same sequence: a pole on the left at 1 m and clutter
 //! at 1.5–2 m over the right third, flown at cruise, so the memory holds the points leaving
-//! the view and the odometry has edges to align. Run with
+//! the view and the odometry has edges to align; last, the same turning toward its dodges
+//! (`yaw_gain_per_s` 0.7), so the memory and the odometry turn too. Run with
 //! `cargo bench -p asternav-core --bench planner`.
 
 #![allow(clippy::expect_used)]
@@ -45,14 +46,16 @@ fn planner_per_frame(c: &mut Criterion) {
     let intrinsics = Intrinsics::from_camera(&Camera::default());
     let frames = frames(&intrinsics);
     let mut group = c.benchmark_group("planner_384x288");
-    for (name, memory_s, visual_odometry) in [
-        ("memory_off_baseline", 0.0, false),
-        ("memory_3s", 3.0, false),
-        ("memory_3s_odometry", 3.0, true),
+    for (name, memory_s, visual_odometry, yaw_gain_per_s) in [
+        ("memory_off_baseline", 0.0, false, 0.0),
+        ("memory_3s", 3.0, false, 0.0),
+        ("memory_3s_odometry", 3.0, true, 0.0),
+        ("memory_3s_odometry_turning", 3.0, true, 0.7),
     ] {
         let config = PlannerConfig {
             memory_s,
             visual_odometry,
+            yaw_gain_per_s,
             ..PlannerConfig::default()
         };
         let mut planner = Planner::new(config, intrinsics).expect("default planner");

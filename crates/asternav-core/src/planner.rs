@@ -550,11 +550,26 @@ pub const COMMAND_LATENCY_S: f64 = 0.05;
 /// default).
 pub const YAW_RESPONSE_TIME_S: f64 = 0.15;
 
-/// Where a point (camera frame, m) lies once the camera has turned right by `angle_rad`
-/// about its vertical axis: what was ahead moves to the left.
-pub fn turned_right([x, y, z]: [f64; 3], angle_rad: f64) -> [f64; 3] {
-    let (sin, cos) = angle_rad.sin_cos();
-    [x * cos - z * sin, y, x * sin + z * cos]
+/// A turn of the camera to the right about its vertical axis, kept as its sine and cosine
+/// so that turning many points costs no trigonometry per point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RightTurn {
+    sin: f64,
+    cos: f64,
+}
+
+impl RightTurn {
+    /// A turn by `angle_rad` (negative: to the left).
+    pub fn by(angle_rad: f64) -> Self {
+        let (sin, cos) = angle_rad.sin_cos();
+        Self { sin, cos }
+    }
+
+    /// Where a point (camera frame, m) lies once the camera has turned: what was ahead
+    /// moves to the left. No turn leaves every coordinate exactly as it was.
+    pub fn apply(self, [x, y, z]: [f64; 3]) -> [f64; 3] {
+        [x * self.cos - z * self.sin, y, x * self.sin + z * self.cos]
+    }
 }
 
 /// What one frame's input says, before the limits.

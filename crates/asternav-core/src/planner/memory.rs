@@ -25,7 +25,7 @@
 use std::collections::VecDeque;
 use std::ops::RangeInclusive;
 
-use super::turned_right;
+use super::RightTurn;
 
 /// How far ahead, in seconds at the current forward speed, a remembered point still counts
 /// as beside the vehicle: one that near is reached before a sidestep could be undone.
@@ -150,13 +150,11 @@ impl ObstacleMemory {
         keep_s: f64,
         replaced: impl Fn([f64; 3]) -> bool,
     ) {
+        let turn = RightTurn::by(turned_rad);
         self.points.retain_mut(|point| {
-            for (coordinate, moved) in point.position_m.iter_mut().zip(displacement_m) {
-                *coordinate -= moved;
-            }
-            if turned_rad != 0.0 {
-                point.position_m = turned_right(point.position_m, turned_rad);
-            }
+            let [x, y, z] = point.position_m;
+            let [moved_x, moved_y, moved_z] = displacement_m;
+            point.position_m = turn.apply([x - moved_x, y - moved_y, z - moved_z]);
             point.age_s += dt_s;
             point.age_s <= keep_s && !replaced(point.position_m)
         });

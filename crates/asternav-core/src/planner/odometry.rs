@@ -25,7 +25,7 @@
 
 use std::collections::VecDeque;
 
-use super::{Intrinsics, turned_right};
+use super::{Intrinsics, RightTurn};
 use crate::depth::DepthMap;
 
 /// Time constant of the autopilot's velocity response the commands are modelled with, s
@@ -84,11 +84,28 @@ struct KeyPoint {
     interior: bool,
 }
 
-/// One past frame's near points, moved and turned since by the modelled motion.
+/// One past frame's near points and the modelled motion since: the points now lie at
+/// `turned_rad` to the right of where they were, less `moved_m` (the frame's own axes), as
+/// [`Keyframe::now`] places them.
 #[derive(Debug, Clone)]
 struct Keyframe {
     points: Vec<KeyPoint>,
+    moved_m: [f64; 3],
+    turned_rad: f64,
     age_s: f64,
+}
+
+impl Keyframe {
+    /// Where `point` lies in the newest camera frame, for this keyframe's `turn` (by its
+    /// `turned_rad`, given so that a pass over the points computes it once).
+    fn now(&self, turn: RightTurn, point: &KeyPoint) -> KeyPoint {
+        let [x, y, z] = point.position_m;
+        let [moved_x, moved_y, moved_z] = self.moved_m;
+        KeyPoint {
+            position_m: turn.apply([x - moved_x, y - moved_y, z - moved_z]),
+            interior: point.interior,
+        }
+    }
 }
 
 /// The velocity-error estimate and what it is measured from.
@@ -144,11 +161,12 @@ impl Odometry {
             dt_s += leg_s;
         }
         for keyframe in &mut self.keyframes {
-            for point in &mut keyframe.points {
-                let [x, y, z] = point.position_m;
-                point.position_m =
-                    turned_right([x - moved_m[0], y - moved_m[1], z - moved_m[2]], turned_rad);
+            // This step in the keyframe's own axes, which the camera has turned away from.
+            let step_m = RightTurn::by(-keyframe.turned_rad).apply(moved_m);
+            for (total, step) in keyframe.moved_m.iter_mut().zip(step_m) {
+                *total += step;
             }
+            keyframe.turned_rad += turned_rad;
             keyframe.age_s += dt_s;
         }
         let [right_mps, forward_mps] = self.error_mps;
@@ -157,12 +175,10 @@ impl Odometry {
             moved_m[1],
             moved_m[2] + forward_mps * dt_s,
         ];
-        if turned_rad != 0.0 {
-            self.modelled_mps = turned_right(self.modelled_mps, turned_rad);
-            let [right_mps, _, forward_mps] =
-                turned_right([right_mps, 0.0, forward_mps], turned_rad);
-            self.error_mps = [right_mps, forward_mps];
-        }
+        let turn = RightTurn::by(turned_rad);
+        self.modelled_mps = turn.apply(self.modelled_mps);
+        let [right_mps, _, forward_mps] = turn.apply([right_mps, 0.0, forward_mps]);
+        self.error_mps = [right_mps, forward_mps];
         true_moved_m
     }
 
@@ -205,6 +221,8 @@ impl Odometry {
         }
         self.keyframes.push_back(Keyframe {
             points: key_points(map, intrinsics, near_m),
+            moved_m: [0.0; 3],
+            turned_rad: 0.0,
             age_s: 0.0,
         });
     }
@@ -257,7 +275,7 @@ fn align(
     // Only points that stay in the image whatever the shift searched count: a shift must
     // not win by pushing badly fitting points out of the view.
     let limit_m = MAX_ERROR_MPS * keyframe.age_s;
-    let stays_in_view = |point: &&KeyPoint| {
+    let stays_in_view = |point: &KeyPoint| {
         let [x, y, z] = point.position_m;
         if z <= limit_m {
             return false;
@@ -284,10 +302,16 @@ fn align(
         within(column, column_reach, intrinsics.width_px)
             && within(row, row_reach, intrinsics.height_px)
     };
-    let points: Vec<&KeyPoint> = keyframe.points.iter().filter(stays_in_view).collect();
+    let turn = RightTurn::by(keyframe.turned_rad);
+    let points: Vec<KeyPoint> = keyframe
+        .points
+        .iter()
+        .map(|point| keyframe.now(turn, point))
+        .filter(stays_in_view)
+        .collect();
     // Edges fix the lateral shift; depths off the edges fix the forward one. Both costs
     // come from one pass over the points: (lateral over all, forward over the interior).
-    let costs_over = |points: &[&KeyPoint], right_m: f64, forward_m: f64| -> [f64; 2] {
+    let costs_over = |points: &[KeyPoint], right_m: f64, forward_m: f64| -> [f64; 2] {
         let (mut lateral, mut forward) = (0.0, 0.0);
         for point in points {
             let [x, y, z] = point.position_m;
@@ -304,7 +328,7 @@ fn align(
         [lateral, forward]
     };
     let costs = |right_m, forward_m| costs_over(&points, right_m, forward_m);
-    let sparse: Vec<&KeyPoint> = points
+    let sparse: Vec<KeyPoint> = points
         .iter()
         .copied()
         .step_by(COARSE_POINT_STRIDE)
@@ -483,6 +507,33 @@ pub(super) mod tests {
         assert!((faded - expected).abs() < 1e-9, "{faded} {expected}");
         odometry.clear();
         assert_eq!(odometry.error_mps(), [0.0, 0.0]);
+    }
+
+    #[test]
+    fn a_past_frame_moves_and_turns_with_the_camera_step_by_step() {
+        let mut odometry = Odometry::default();
+        let point = KeyPoint {
+            position_m: [0.3, -0.1, 2.0],
+            interior: true,
+        };
+        odometry.keyframes.push_back(Keyframe {
+            points: vec![point],
+            moved_m: [0.0; 3],
+            turned_rad: 0.0,
+            age_s: 0.0,
+        });
+        // Each step moves the point against the motion, then turns it against the turn.
+        let mut expected = point.position_m;
+        for (command_mps, turned_rad) in [([0.2, 0.0, 0.5], 0.3), ([-0.1, 0.05, 0.4], -0.5)] {
+            let [x, y, z] = expected;
+            let [dx, dy, dz] = odometry.advance(&[(command_mps, 0.05)], turned_rad);
+            expected = RightTurn::by(turned_rad).apply([x - dx, y - dy, z - dz]);
+        }
+        let keyframe = &odometry.keyframes[0];
+        let now = keyframe.now(RightTurn::by(keyframe.turned_rad), &point);
+        for (got, want) in now.position_m.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-12, "{now:?} {expected:?}");
+        }
     }
 
     /// Flies a planner `steps` frames toward `poles` (camera-frame (x, z) centres at the

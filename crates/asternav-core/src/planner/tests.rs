@@ -1028,10 +1028,10 @@ fn braked_beside_a_remembered_trunk_the_planner_does_not_sidestep_into_it() {
 
 #[test]
 fn turning_right_moves_what_was_ahead_to_the_left() {
-    let [x, y, z] = turned_right([0.0, 0.25, 1.0], std::f64::consts::FRAC_PI_2);
+    let [x, y, z] = RightTurn::by(std::f64::consts::FRAC_PI_2).apply([0.0, 0.25, 1.0]);
     assert!((x + 1.0).abs() < 1e-12 && y == 0.25 && z.abs() < 1e-12);
     // 30°: x' = cos 30° − 2 sin 30°, z' = sin 30° + 2 cos 30°.
-    let [x, _, z] = turned_right([1.0, 0.0, 2.0], 30.0_f64.to_radians());
+    let [x, _, z] = RightTurn::by(30.0_f64.to_radians()).apply([1.0, 0.0, 2.0]);
     assert!((x - (0.75_f64.sqrt() - 1.0)).abs() < 1e-12, "{x}");
     assert!((z - (0.5 + 3.0_f64.sqrt())).abs() < 1e-12, "{z}");
 }

@@ -655,8 +655,6 @@ mod tests {
         assert_eq!(stopping_speed(1.0, 0.0, 0.005), 0.0);
     }
 
-    /// Flies `command` for `seconds`, re-sent every 0.1 s, in 5 ms steps; returns the largest
-    /// y reached.
     #[test]
     fn a_yaw_rate_command_turns_the_nose_right_through_the_response_lag() {
         let turn = |rate_radps: f32, seconds: f64| {
@@ -687,6 +685,8 @@ mod tests {
         );
     }
 
+    /// Flies `command` for `seconds`, re-sent every 0.1 s, in 5 ms steps; returns the largest
+    /// y reached.
     fn fly_for(vehicle: &mut Vehicle, command: VelocityCommand, seconds: f64) -> f64 {
         let mut highest = f64::NEG_INFINITY;
         for step in 0..(seconds / 0.005).round() as usize {
