@@ -324,8 +324,13 @@ def slow_model(path: Path, *, iterations: int, bright_iterations: int = 0) -> Pa
     return path
 
 
+PROBE_ITERATIONS = 100
+
+
 def iteration_cost_s() -> float:
-    """Seconds per loop iteration of :func:`slow_model` in ONNX Runtime on one thread."""
+    """Seconds per loop iteration of :func:`slow_model` in ONNX Runtime on one thread, from the
+    fastest of several runs: a lower bound, so a model built from it is at least as slow as asked
+    whether the machine is busier while this measures or while the model flies."""
     import tempfile
 
     import onnxruntime as ort
@@ -336,17 +341,17 @@ def iteration_cost_s() -> float:
     frame = np.zeros((1, 1, 288, 384), np.float32)
     costs = []
     with tempfile.TemporaryDirectory() as folder:
-        for count in (0, 20):
+        for count in (0, PROBE_ITERATIONS):
             path = slow_model(Path(folder) / f"probe{count}.onnx", iterations=count)
             session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
             session.run(None, {"image": frame})
             times = []
-            for _ in range(5):
+            for _ in range(7):
                 started = time.perf_counter()
                 session.run(None, {"image": frame})
                 times.append(time.perf_counter() - started)
-            costs.append(sorted(times)[2])
-    return max((costs[1] - costs[0]) / 20, 1e-5)
+            costs.append(min(times))
+    return max((costs[1] - costs[0]) / PROBE_ITERATIONS, 1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -380,7 +385,9 @@ def test_the_slow_model_keeps_the_interface_and_costs_what_it_is_built_for(
 def test_slow_inference_drops_frames_but_setpoints_stay_on_time(
     tmp_path: Path, loop_cost_s: float
 ) -> None:
-    iterations = max(1, round(0.09 / loop_cost_s))
+    # Twice the frame period at the fastest measured cost; CI once measured the cost on a busy
+    # machine and flew on an idle one, and 90 ms built that way ran in 59 ms.
+    iterations = max(1, round(0.1 / loop_cost_s))
     model = slow_model(tmp_path / "slow.onnx", iterations=iterations)
     # A re-sent plan is as old as its frame: up to a frame period plus two inferences, more
     # on a loaded machine. This test is about setpoint timing, so the stale-plan limit
@@ -393,7 +400,7 @@ def test_slow_inference_drops_frames_but_setpoints_stay_on_time(
             # One intra-op thread, as iteration_cost_s measured: with one per core the
             # MatMul splits and the model can run faster than the frame period.
             "perception": {"model": str(model), "require_bank_match": True, "threads": 1},
-            "control": {"perception_timeout_s": 0.4},
+            "control": {"perception_timeout_s": 0.6},
         },
     )
     stats = run.session["final_stats"]
