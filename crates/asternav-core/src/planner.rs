@@ -675,6 +675,13 @@ impl Planner {
         })
     }
 
+    /// Starts afresh, as [`Self::new`] left it: [`Self::reset`], and the heading counts from
+    /// where the nose points now, the course of a new engagement or flight.
+    pub fn restart(&mut self) {
+        self.reset();
+        self.heading_rad = 0.0;
+    }
+
     /// The configuration in use.
     pub fn config(&self) -> &PlannerConfig {
         &self.config

@@ -67,9 +67,10 @@ impl Perception {
         self.depth.sigma_m.view()
     }
 
-    /// Forgets the planner's smoothing and memory, as after a fail-safe or a new engagement.
-    pub fn reset(&mut self) {
-        self.planner.reset();
+    /// Starts the planner afresh for a new engagement: its course is the heading now
+    /// ([`Planner::restart`]).
+    pub fn restart(&mut self) {
+        self.planner.restart();
     }
 
     /// Runs the backend on `image`; `Err` is the frame's fail-safe.

@@ -435,7 +435,7 @@ impl InferenceStage {
                 // While nothing flew its commands (disarmed, another mode, the link lost),
                 // the planner's memory was moved by commands nobody flew: a new engagement
                 // starts from what the camera sees now.
-                self.perception.reset();
+                self.perception.restart();
                 last_stamp = None;
                 engagements_seen = engagements;
                 tracing::info!("autopilot engaged: the planner starts afresh");

@@ -170,6 +170,27 @@ fn a_turned_planner_in_open_space_turns_back_onto_its_course() {
 }
 
 #[test]
+fn a_hold_keeps_the_course_and_a_new_engagement_takes_the_nose_as_it() {
+    let map = depth_map(open_scene(), 0.05);
+    let config = PlannerConfig {
+        yaw_gain_per_s: 2.0,
+        ..PlannerConfig::default()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    planner.heading_rad = 0.3;
+    // A fail-safe hold turns nothing, so the course stays 0.3 rad left of the nose.
+    planner.reset();
+    let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    assert!(close(plan.target.yaw_rate_radps, -0.6, 1e-6), "{plan:?}");
+    // A new engagement flies on from where the nose points.
+    planner.restart();
+    assert_eq!(planner.heading_rad(), 0.0);
+    let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    assert_eq!(plan.target.yaw_rate_radps, 0.0, "{plan:?}");
+    assert_eq!(plan.target.right_mps, 0.0, "{plan:?}");
+}
+
+#[test]
 fn obstacle_on_top_is_dodged_down() {
     let mut depth = open_scene();
     depth.slice_mut(s![..24, ..]).fill(0.8);

@@ -52,7 +52,12 @@ pub struct FlightParams {
     pub substep_s: f64,
     /// A flight that has not crossed the goal line after this long has failed, s.
     pub max_time_s: f64,
-    /// Frames of the start pose shown to the pilot before the flight starts.
+    /// Frames of the start pose shown to the pilot before the flight starts. The default,
+    /// 1, is the frame whose plan the first tick flies, as each later tick flies the plan
+    /// of the frame before it. The vehicle flies none of the setpoints planned on earlier
+    /// ones, so a planner that dead-reckons its own commands would start the flight
+    /// believing it had moved and turned, and its visual odometry would read the
+    /// difference as drift.
     pub warmup_ticks: u32,
     /// Each flight starts up to this far left or right of the scene's start, drawn
     /// uniformly from the flight's seed, m.
@@ -67,7 +72,7 @@ impl Default for FlightParams {
             rate_hz: 20.0,
             substep_s: 0.005,
             max_time_s: 90.0,
-            warmup_ticks: 20,
+            warmup_ticks: 1,
             start_jitter_m: 0.2,
             vehicle: VehicleParams::default(),
         }
@@ -444,7 +449,11 @@ mod tests {
     #[test]
     fn flying_straight_into_the_wall_collides_where_the_sphere_touches_it() {
         let mut pilot = scripted(1.0, 0.0, 0.0);
-        let record = fly(&wall_scene(), &mut renderer(), &mut pilot, &calm(), 0).unwrap();
+        let params = FlightParams {
+            warmup_ticks: 20,
+            ..calm()
+        };
+        let record = fly(&wall_scene(), &mut renderer(), &mut pilot, &params, 0).unwrap();
         assert_eq!(
             record.outcome,
             Outcome::Collision {

@@ -87,8 +87,8 @@ impl InProcessPilot {
 impl Pilot for InProcessPilot {
     fn begin_flight(&mut self) {
         match &mut self.depth_source {
-            DepthSource::Backend(perception) => perception.reset(),
-            DepthSource::Truth { planner, .. } => planner.reset(),
+            DepthSource::Backend(perception) => perception.restart(),
+            DepthSource::Truth { planner, .. } => planner.restart(),
         }
         self.pending = None;
         self.last_frame_s = None;

@@ -486,8 +486,8 @@ impl SitlPilot {
     }
 
     /// Publishes blank frames until the runtime's telemetry says its camera is up and its
-    /// setpoints go out; the flight's warm-up ticks then give its planner real frames of
-    /// the start pose.
+    /// setpoints go out; each flight's frames then start at its first tick (after any
+    /// warm-up ticks).
     fn wait_ready(&mut self) -> Result<(), FlightError> {
         let session = match &self.camera {
             Some(camera) => camera.session.clone(),
