@@ -570,6 +570,16 @@ impl RightTurn {
     pub fn apply(self, [x, y, z]: [f64; 3]) -> [f64; 3] {
         [x * self.cos - z * self.sin, y, x * self.sin + z * self.cos]
     }
+
+    /// Where a point (camera frame, m) lies once the camera has moved by `moved_m` (in the
+    /// same axes) and then turned.
+    pub fn after_moving(
+        self,
+        [x, y, z]: [f64; 3],
+        [moved_x, moved_y, moved_z]: [f64; 3],
+    ) -> [f64; 3] {
+        self.apply([x - moved_x, y - moved_y, z - moved_z])
+    }
 }
 
 /// What one frame's input says, before the limits.

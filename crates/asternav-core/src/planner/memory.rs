@@ -152,9 +152,7 @@ impl ObstacleMemory {
     ) {
         let turn = RightTurn::by(turned_rad);
         self.points.retain_mut(|point| {
-            let [x, y, z] = point.position_m;
-            let [moved_x, moved_y, moved_z] = displacement_m;
-            point.position_m = turn.apply([x - moved_x, y - moved_y, z - moved_z]);
+            point.position_m = turn.after_moving(point.position_m, displacement_m);
             point.age_s += dt_s;
             point.age_s <= keep_s && !replaced(point.position_m)
         });

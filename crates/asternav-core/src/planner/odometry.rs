@@ -99,10 +99,8 @@ impl Keyframe {
     /// Where `point` lies in the newest camera frame, for this keyframe's `turn` (by its
     /// `turned_rad`, given so that a pass over the points computes it once).
     fn now(&self, turn: RightTurn, point: &KeyPoint) -> KeyPoint {
-        let [x, y, z] = point.position_m;
-        let [moved_x, moved_y, moved_z] = self.moved_m;
         KeyPoint {
-            position_m: turn.apply([x - moved_x, y - moved_y, z - moved_z]),
+            position_m: turn.after_moving(point.position_m, self.moved_m),
             interior: point.interior,
         }
     }

@@ -135,15 +135,21 @@ fn a_turning_planner_sidesteps_only_as_far_as_its_view_reaches_and_turns_toward_
     }
 }
 
-#[test]
-fn a_turned_planner_in_open_space_turns_back_onto_its_course() {
-    let map = depth_map(open_scene(), 0.05);
+/// A planner turning at 2/s per radian whose nose is `heading_rad` right of its course.
+fn turned_planner(heading_rad: f64) -> Planner {
     let config = PlannerConfig {
         yaw_gain_per_s: 2.0,
         ..PlannerConfig::default()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
-    planner.heading_rad = 0.3;
+    planner.heading_rad = heading_rad;
+    planner
+}
+
+#[test]
+fn a_turned_planner_in_open_space_turns_back_onto_its_course() {
+    let map = depth_map(open_scene(), 0.05);
+    let mut planner = turned_planner(0.3);
     let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
     // The cruise pulls along the course, 0.3 rad left of the nose, and the nose follows at
     // 2/s per radian.
@@ -172,12 +178,7 @@ fn a_turned_planner_in_open_space_turns_back_onto_its_course() {
 #[test]
 fn a_hold_keeps_the_course_and_a_new_engagement_takes_the_nose_as_it() {
     let map = depth_map(open_scene(), 0.05);
-    let config = PlannerConfig {
-        yaw_gain_per_s: 2.0,
-        ..PlannerConfig::default()
-    };
-    let mut planner = Planner::new(config, intrinsics()).unwrap();
-    planner.heading_rad = 0.3;
+    let mut planner = turned_planner(0.3);
     // A fail-safe hold turns nothing, so the course stays 0.3 rad left of the nose.
     planner.reset();
     let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
