@@ -353,6 +353,31 @@ fn presets_hit_the_papers_traversability() {
 }
 
 #[test]
+fn with_avoidbench_default_drone_the_empty_hall_measures_below_the_papers_boxes() {
+    // 11 × 4 points, across at 0.75–3.75 m. Each sees 11 m along the hall and 4.5 m across
+    // on its axis rays; the diagonals add 346√2 m over all 44 points. So the mean free ray
+    // is (44 · 15.5 + 346√2) / 352 = 3.3276 m.
+    let hall = Scene {
+        obstacles: Vec::new(),
+        ..preset("boxes", 0).expect("preset")
+    };
+    let mean_ray_m = (44.0 * 15.5 + 346.0 * SQRT2) / 352.0;
+    let robot_t = t_of(&hall);
+    assert!((robot_t - mean_ray_m / 0.21).abs() < 1e-9, "T = {robot_t}");
+    let avoidbench_drone = TraversabilityParams {
+        drone_size_m: 0.5 * SQRT2,
+        ..TraversabilityParams::default()
+    };
+    let avoidbench_t = traversability(&hall, &avoidbench_drone)
+        .expect("measurable")
+        .value;
+    assert!((avoidbench_t - 4.706).abs() < 1e-3, "T = {avoidbench_t}");
+    // Obstacles only shorten rays and zero the points they cover, so with that drone no
+    // layout of boxes in the hall could measure the paper's 4.80.
+    assert!(avoidbench_t < 4.80);
+}
+
+#[test]
 fn a_preset_tuned_to_another_traversability_hits_it_by_thinning_the_same_layout() {
     let paper = preset("forest2", 0).expect("preset");
     for target in [12.0, 16.0] {
