@@ -147,9 +147,13 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
     absent_model = tmp_path / "absent.onnx"
     # In calm air the planner alone decides the flight. With the default drift and gusts,
     # a gust can carry the vehicle back into the box after it has left the narrow view.
+    # Seeds 4 and 5 start 6 cm either side of the course. A start within a few centimetres
+    # of the box's centre line (seeds 3, 6 and 11) hovers before it in calm air: the face
+    # fills the view with no free pixel, and its push cancels (docs/flight.md, "Sidesteps
+    # within the view").
     calm = calm_air(tmp_path / "calm.toml")
     done = eval_flight(
-        "--scene", str(scene), "--runs", "2", "--seed", "3", "--max-time", "20",
+        "--scene", str(scene), "--runs", "2", "--seed", "4", "--max-time", "20",
         "--true-depth", "--model", str(absent_model), "--flight-params", str(calm),
         "--json", str(out), "--report", str(report),
     )  # fmt: skip

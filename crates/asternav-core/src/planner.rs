@@ -38,10 +38,13 @@
 //! motion, and while flying forward subtracts the lateral error from its command, so the
 //! vehicle holds the track it can see.
 //!
+//! The view covers a narrow wedge ahead, so the planner moves sideways only as fast as
+//! that wedge has covered the way (`lateral_within_view`): a faster sidestep carries the
+//! body into space no frame has shown.
+//!
 //! The nose holds the start heading unless `yaw_gain_per_s` turns it toward the commanded
 //! motion. A turning planner dead-reckons its heading from its own turn commands, pulls
-//! its cruise along the start heading, turns its memory and odometry with the camera, and
-//! moves sideways only as fast as its view covers the way.
+//! its cruise along the start heading, and turns its memory and odometry with the camera.
 //!
 //! Frames: camera x right, y down, z forward; the command is MAVLink body FRD (forward,
 //! right, down), so camera x → right, camera y → down, camera z → forward. The dodge is
@@ -254,11 +257,16 @@ pub struct PlannerConfig {
     /// Like `memory_range_m` it must lie below the depth network's far limit, but open space
     /// read at that limit only weakens an alignment, so it may come closer to it.
     pub odometry_range_m: f64,
+    /// Hold the sideways speed to what the view has covered: at most the forward speed
+    /// times the half-view's slope, plus [`WEAK_DODGE_SHARE`] of `max_lateral_mps` so that
+    /// a braked vehicle still edges aside. A faster sidestep moves the body into space
+    /// beside the ±11° view that no frame has shown (docs/flight.md, "Sidesteps within the
+    /// view").
+    pub lateral_within_view: bool,
     /// Turn rate per radian between the nose and the commanded velocity's direction, 1/s,
-    /// [0, 20]: the camera turns to look where the vehicle goes, the cruise pulls back along
-    /// the start heading, and sideways speed is held to what the view has covered
-    /// ([`WEAK_DODGE_SHARE`] beyond it). 0, the default, never turns: the nose keeps the
-    /// start heading (docs/flight.md "Yaw" measures both).
+    /// [0, 20]: the camera turns to look where the vehicle goes, and the cruise pulls back
+    /// along the start heading. 0, the default, never turns: the nose keeps the start
+    /// heading (docs/flight.md "Yaw" measures both).
     pub yaw_gain_per_s: f64,
     /// Largest turn rate, rad/s, (0, 10].
     pub max_yaw_rate_radps: f64,
@@ -286,6 +294,7 @@ impl Default for PlannerConfig {
             side_clearance_m: 0.3,
             visual_odometry: true,
             odometry_range_m: 2.4,
+            lateral_within_view: true,
             yaw_gain_per_s: 0.0,
             max_yaw_rate_radps: 1.0,
         }
@@ -1099,7 +1108,8 @@ impl Planner {
 
     /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre (zero
     /// when braking), plus the dodge scaled down as a whole (keeping its direction) to fit
-    /// the lateral and vertical limits, then held to what the remembered obstacles beside
+    /// the lateral and vertical limits, held to what the view has covered
+    /// ([`Self::within_view`]), then to what the remembered obstacles beside
     /// the vehicle allow (see [`Self::beside_remembered`]), less the estimated lateral
     /// velocity error while flying forward.
     fn target(&self, scene: &Scene) -> [f64; 3] {
@@ -1143,13 +1153,11 @@ impl Planner {
         }
     }
 
-    /// A vehicle that turns to look moves sideways only as fast as its view has covered the
-    /// way: at most the forward speed times the half-view's slope, plus
-    /// [`WEAK_DODGE_SHARE`] of `max_lateral_mps`, so that a braked one still edges aside
-    /// while it turns. One that never turns keeps `right_mps`.
+    /// `right_mps` held to what the view has covered at `forward_mps`, with
+    /// `lateral_within_view`.
     fn within_view(&self, forward_mps: f64, right_mps: f64) -> f64 {
         let config = &self.config;
-        if config.yaw_gain_per_s == 0.0 {
+        if !config.lateral_within_view {
             return right_mps;
         }
         let reach_mps =

@@ -618,6 +618,7 @@ pub(super) mod tests {
         // once reads the lag of each change of speed as an error (0.007 m/s here).
         let config = crate::planner::PlannerConfig {
             max_lateral_mps: 0.2,
+            lateral_within_view: false,
             ..crate::planner::PlannerConfig::default()
         };
         let poles = [[0.2, 2.2], [-0.25, 2.4]];

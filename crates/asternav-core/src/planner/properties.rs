@@ -40,6 +40,7 @@ prop_compose! {
         side_clearance_m in closed(0.0, 5.0),
         visual_odometry in any::<bool>(),
         odometry_range_m in open_closed(0.0, 20.0),
+        lateral_within_view in any::<bool>(),
         yaw_gain_per_s in prop_oneof![Just(0.0), closed(0.0, 20.0)],
         max_yaw_rate_radps in open_closed(0.0, 10.0),
     ) -> PlannerConfig {
@@ -63,6 +64,7 @@ prop_compose! {
             side_clearance_m,
             visual_odometry,
             odometry_range_m,
+            lateral_within_view,
             yaw_gain_per_s,
             max_yaw_rate_radps,
         }

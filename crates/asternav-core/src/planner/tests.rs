@@ -16,8 +16,17 @@ fn intrinsics() -> Intrinsics {
     }
 }
 
+/// The defaults with sidesteps as fast as the view's dodge asks: most tests here check that
+/// dodge against hand sums, and holding it to the view has its own tests.
+fn unheld() -> PlannerConfig {
+    PlannerConfig {
+        lateral_within_view: false,
+        ..PlannerConfig::default()
+    }
+}
+
 fn planner() -> Planner {
-    Planner::new(PlannerConfig::default(), intrinsics()).unwrap()
+    Planner::new(unheld(), intrinsics()).unwrap()
 }
 
 fn depth_map(depth_m: Array2<f32>, sigma_m: f32) -> DepthMap {
@@ -111,17 +120,21 @@ fn obstacle_on_the_left_half_is_dodged_right_by_the_hand_computed_amount() {
 }
 
 #[test]
-fn a_turning_planner_sidesteps_only_as_far_as_its_view_reaches_and_turns_toward_it() {
+fn sidesteps_are_held_to_what_the_view_has_covered_and_a_turning_planner_turns_toward_them() {
     let map = left_half_at_1_2_m();
     let forward: f64 = 0.5 * (1.0 - 0.75 * 0.5);
     // The half-view's slope is 32/100: 0.3125 m/s forward covers 0.1 m/s of sidestep, and
     // a tenth of the 1 m/s lateral limit is allowed on top.
     let reach = forward * 0.32 + 0.1;
-    for (gain, yaw_rate) in [(1.0, (reach / forward).atan()), (2.0, 1.0)] {
-        let config = PlannerConfig {
-            yaw_gain_per_s: gain,
-            ..PlannerConfig::default()
-        };
+    let turning = |gain| PlannerConfig {
+        yaw_gain_per_s: gain,
+        ..PlannerConfig::default()
+    };
+    for (config, yaw_rate) in [
+        (PlannerConfig::default(), 0.0),
+        (turning(1.0), (reach / forward).atan()),
+        (turning(2.0), 1.0),
+    ] {
         let mut planner = Planner::new(config, intrinsics()).unwrap();
         let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
         assert!(close(plan.target.right_mps, reach, 1e-6), "{plan:?}");
@@ -131,15 +144,22 @@ fn a_turning_planner_sidesteps_only_as_far_as_its_view_reaches_and_turns_toward_
             close(plan.target.yaw_rate_radps, yaw_rate, 1e-6),
             "{plan:?}"
         );
-        assert!(plan.command.yaw_rate_radps > 0.0, "{plan:?}");
+        assert_eq!(
+            plan.command.yaw_rate_radps > 0.0,
+            yaw_rate > 0.0,
+            "{plan:?}"
+        );
     }
+    // Unheld, the view's whole dodge of 0.5555 m/s passes.
+    let plan = plan_depth(&map);
+    assert!(plan.target.right_mps > 0.55, "{plan:?}");
 }
 
 /// A planner turning at 2/s per radian whose nose is `heading_rad` right of its course.
 fn turned_planner(heading_rad: f64) -> Planner {
     let config = PlannerConfig {
         yaw_gain_per_s: 2.0,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
     planner.heading_rad = heading_rad;
@@ -321,7 +341,7 @@ fn mirroring_a_scene_negates_the_lateral_command() {
     // centred_symmetric_obstacles_are_dodged_right).
     let weak_push = PlannerConfig {
         repulsive_gain_m2: 0.5,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     for _ in 0..20 {
@@ -335,7 +355,7 @@ fn mirroring_a_scene_negates_the_lateral_command() {
             depth_m: depth_m.slice(s![.., ..;-1]).to_owned(),
             sigma_m: sigma_m.slice(s![.., ..;-1]).to_owned(),
         };
-        for (config, min_share) in [(PlannerConfig::default(), 0.0), (weak_push.clone(), 0.1)] {
+        for (config, min_share) in [(unheld(), 0.0), (weak_push.clone(), 0.1)] {
             let plan = |map: &DepthMap| {
                 let mut planner = Planner::new(config.clone(), intrinsics()).unwrap();
                 planner.plan(PlannerInput::Depth(map), 0.05).unwrap()
@@ -394,7 +414,7 @@ fn uncertainty_makes_the_planner_more_cautious() {
 
     let config = PlannerConfig {
         caution_sigmas: 0.0,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut trusting = Planner::new(config, intrinsics()).unwrap();
     let plan = trusting
@@ -526,7 +546,7 @@ fn config_errors_name_the_key_and_its_range() {
     }
     let err = PlannerConfig {
         min_foreground_fraction: 1.0,
-        ..PlannerConfig::default()
+        ..unheld()
     }
     .validate()
     .unwrap_err();
@@ -534,7 +554,7 @@ fn config_errors_name_the_key_and_its_range() {
     // The brake distance cannot lie beyond the foreground depth that defines foreground.
     let err = PlannerConfig {
         brake_distance_m: 1.6,
-        ..PlannerConfig::default()
+        ..unheld()
     }
     .validate()
     .unwrap_err();
@@ -617,7 +637,7 @@ fn foreground_mode_steers_toward_free_space_on_the_right() {
     mask.slice_mut(s![.., ..40]).fill(true);
     let config = PlannerConfig {
         free_space_gain: 5.0,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let plan = plan_mask(config, &mask);
     // Free columns 40..64 have their centroid at 51.5: slope 0.2, times gain 5 and 0.5 m/s.
@@ -639,7 +659,7 @@ fn a_zero_free_space_gain_sidesteps_toward_the_free_side() {
     mask.slice_mut(s![.., 24..]).fill(true);
     let config = PlannerConfig {
         free_space_gain: 0.0,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let plan = plan_mask(config, &mask);
     assert!(close(plan.target.right_mps, -0.1, 1e-7), "{plan:?}");
@@ -650,7 +670,7 @@ fn foreground_mode_picks_the_largest_free_region() {
     let mut mask = Array2::from_elem((48, 64), false);
     // A pole over columns 30..38 leaves 30 free columns on the left, 26 on the right.
     mask.slice_mut(s![.., 30..38]).fill(true);
-    let plan = plan_mask(PlannerConfig::default(), &mask);
+    let plan = plan_mask(unheld(), &mask);
     // Left centroid at column 14.5: slope −0.17, times gain 10 and 0.5 m/s.
     assert!(close(plan.target.right_mps, -0.85, 1e-6), "{plan:?}");
 }
@@ -660,7 +680,7 @@ fn foreground_mode_flies_on_when_the_centre_is_clear_and_slides_when_all_is_bloc
     let mut mask = Array2::from_elem((48, 64), false);
     // Foreground outside the central window (columns 19..45) is no reason to dodge.
     mask.slice_mut(s![.., ..8]).fill(true);
-    let plan = plan_mask(PlannerConfig::default(), &mask);
+    let plan = plan_mask(unheld(), &mask);
     assert_eq!(
         plan.target,
         VelocityCommand {
@@ -679,16 +699,16 @@ fn foreground_mode_flies_on_when_the_centre_is_clear_and_slides_when_all_is_bloc
         yaw_rate_radps: 0.0,
     };
     let mut blocked = Array2::from_elem((48, 64), true);
-    let plan = plan_mask(PlannerConfig::default(), &blocked);
+    let plan = plan_mask(unheld(), &blocked);
     assert_eq!(plan.target, slide, "{plan:?}");
     // A free speck (4 px of 3072, under the 0.2 % min_foreground_fraction) in the bottom
     // corner is no way through: no steer down toward it.
     blocked.slice_mut(s![46.., 62..]).fill(false);
-    let plan = plan_mask(PlannerConfig::default(), &blocked);
+    let plan = plan_mask(unheld(), &blocked);
     assert_eq!(plan.target, slide, "{plan:?}");
     // Twice that (8 px) is a region, and PeAR steers toward it: right and down.
     blocked.slice_mut(s![44.., 62..]).fill(false);
-    let plan = plan_mask(PlannerConfig::default(), &blocked);
+    let plan = plan_mask(unheld(), &blocked);
     assert!(
         plan.target.right_mps > 0.1 && plan.target.down_mps > 0.0,
         "{plan:?}"
@@ -736,7 +756,7 @@ fn centred_symmetric_obstacles_are_dodged_right() {
     assert!(close(plan.target.right_mps, 0.9, 1e-6), "{plan:?}");
     // The foreground mode shares the rule and the tie-break.
     let mask = pole.depth_m.mapv(|z| z < 1.25);
-    let plan = plan_mask(PlannerConfig::default(), &mask);
+    let plan = plan_mask(unheld(), &mask);
     assert!(close(plan.target.right_mps, 0.9, 1e-6), "{plan:?}");
 
     // A box centred in both axes (rows 14..34, columns 22..42) leaves one ring of free
@@ -806,7 +826,7 @@ fn full_resolution_free_space_is_searched_on_a_grid_with_the_same_answer() {
     mask.slice_mut(s![.., ..240]).fill(true);
     let config = PlannerConfig {
         free_space_gain: 5.0,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut planner = Planner::new(config, intrinsics).unwrap();
     let plan = planner
@@ -829,7 +849,7 @@ fn pass_an_obstacle_on_the_right(memory_s: f64, last: &Array2<f32>) -> Plan {
         max_accel_mps2: 100.0,
         memory_s,
         visual_odometry: false,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
     let mut patch = open_scene();
@@ -914,7 +934,7 @@ fn after_passing(patch: &Array2<f32>) -> Plan {
         foreground_depth_m: 0.8,
         forward_speed_mps: 1.0,
         visual_odometry: false,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
     let mut plan = |depth: &Array2<f32>| {
@@ -956,7 +976,7 @@ fn an_obstacle_leaving_the_view_slowly_is_remembered_until_it_is_passed() {
         max_accel_mps2: 100.0,
         side_clearance_m: 0.4,
         visual_odometry: false,
-        ..PlannerConfig::default()
+        ..unheld()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
     let dt_s = 0.05;
@@ -989,7 +1009,7 @@ fn braked_dodge_config() -> PlannerConfig {
         max_accel_mps2: 100.0,
         max_lateral_mps: 0.01,
         visual_odometry: false,
-        ..PlannerConfig::default()
+        ..unheld()
     }
 }
 
