@@ -159,7 +159,7 @@ fn sidesteps_are_held_to_what_the_view_has_covered_and_a_turning_planner_turns_t
 fn turned_planner(heading_rad: f64) -> Planner {
     let config = PlannerConfig {
         yaw_gain_per_s: 2.0,
-        ..unheld()
+        ..PlannerConfig::default()
     };
     let mut planner = Planner::new(config, intrinsics()).unwrap();
     planner.heading_rad = heading_rad;
@@ -546,7 +546,7 @@ fn config_errors_name_the_key_and_its_range() {
     }
     let err = PlannerConfig {
         min_foreground_fraction: 1.0,
-        ..unheld()
+        ..PlannerConfig::default()
     }
     .validate()
     .unwrap_err();
@@ -554,7 +554,7 @@ fn config_errors_name_the_key_and_its_range() {
     // The brake distance cannot lie beyond the foreground depth that defines foreground.
     let err = PlannerConfig {
         brake_distance_m: 1.6,
-        ..unheld()
+        ..PlannerConfig::default()
     }
     .validate()
     .unwrap_err();
