@@ -53,9 +53,16 @@ def hand_made_record() -> dict[str, Any]:
             "session_s": 120.0,
             "ready_session_s": [1.0],
             # Before the runtime is ready its memory is still its start-up's: left out.
-            "rss": [{"session_s": 0.5, "pid": 1, "rss_kib": 5 * 1024}]
+            "rss": [{"session_s": 0.5, "pid": 1, "rss_kib": 5 * 1024, "anon_kib": 2 * 1024}]
             + [
-                {"session_s": 1.0 + 60.0 * i / 9, "pid": 1, "rss_kib": 1024 * (100 + (i >= 5))}
+                {
+                    "session_s": 1.0 + 60.0 * i / 9,
+                    "pid": 1,
+                    "rss_kib": 1024 * (100 + (i >= 5)),
+                    # The mapped pages are dropped and read back; the heap grows 1 MB per
+                    # sample.
+                    "anon_kib": 1024 * (40 + i),
+                }
                 for i in range(10)
             ],
             "stats": [
@@ -81,6 +88,11 @@ def test_soak_figures_from_a_hand_made_record() -> None:
     )
     # First tenth = 1 sample (100 MB), last tenth = 1 sample (101 MB).
     assert result["rss_growth_mb"] == pytest.approx(1.0)
+    # 40 MB to 49 MB on a straight line over one minute: 9 MB/min, no noise.
+    assert (result["anon_start_mb"], result["anon_end_mb"]) == (40.0, 49.0)
+    assert result["anon_growth_mb"] == pytest.approx(9.0)
+    assert result["anon_slope_mb_per_min"] == pytest.approx(9.0)
+    assert result["anon_noise_mb"] == pytest.approx(0.0, abs=1e-9)
     assert result["missed_tick_pct"] == pytest.approx(100 * 3 / 2400)
     # The last message of window 0 (59 s) has p99 22, window 1 (119 s) has 30: the worst.
     assert [w["p99_latency_ms"] for w in result["latency_windows"]] == [22.0, 30.0]
@@ -130,10 +142,13 @@ def test_a_one_minute_soak_holds_memory_ticks_and_latency(tmp_path: Path) -> Non
     for key in ("rss_start_mb", "rss_end_mb", "missed_tick_pct", "p99_latency_ms"):
         assert key in result, key
     assert result["minutes"] >= 1.0
-    # A debug build of the runtime with the shipped model: tens of MB, not growing by more
-    # than a few MB in a minute.
+    # A debug build of the runtime with the shipped model: tens of MB, its heap not growing by
+    # more than a few MB in a minute. The resident set is only held from above: on a busy CI
+    # machine it once fell 40 MB in the minute, which is the kernel's doing, not a leak.
     assert 10 < result["rss_start_mb"] < 1000
-    assert abs(result["rss_end_mb"] - result["rss_start_mb"]) < 25, result
+    assert 0 < result["anon_start_mb"] <= result["rss_start_mb"]
+    assert result["anon_growth_mb"] < 25, result
+    assert result["rss_end_mb"] - result["rss_start_mb"] < 25, result
     # The target is 0.1 %; one minute on a shared CI machine gets a looser bound.
     assert result["missed_tick_pct"] < 1.0, result
     assert result["setpoint_rate_hz"] > 18.0, result

@@ -247,7 +247,8 @@ def _eval_soak(args: argparse.Namespace) -> int:
     result = soak.run(options, args.json, args.report)
     print(
         f"soak {result['minutes']:.1f} min: RSS {result['rss_start_mb']:.1f} -> "
-        f"{result['rss_end_mb']:.1f} MB (peak {result['rss_max_mb']:.1f}), missed ticks "
+        f"{result['rss_end_mb']:.1f} MB (peak {result['rss_max_mb']:.1f}), heap "
+        f"{result['anon_growth_mb']:+.1f} MB, missed ticks "
         f"{result['missed_tick_pct']:.3f} %, p99 {result['p99_latency_ms']:.1f} ms, "
         f"{result['setpoints']} setpoints, log {result['log_bytes']} bytes"
     )

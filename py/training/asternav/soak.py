@@ -2,11 +2,11 @@
 
 Runs ``asternav-sim flight --sitl --scene all --duration S``: the unmodified
 ``asternav-onboard`` flies the four preset scenes in turn, back to back, at 20 Hz, while the
-simulator samples the runtime's resident memory (``VmRSS``) and keeps every ``<prefix>/stats``
-message it publishes (docs/telemetry.md). This module turns that record into the soak's
-figures: memory at the start, end and peak with its growth against its own noise, missed
-control ticks, the frame-to-setpoint p99 per window, the setpoint intervals the autopilot saw
-per window, and the runtime's log volume.
+simulator samples the runtime's resident memory (``VmRSS`` and ``RssAnon``) and keeps every
+``<prefix>/stats`` message it publishes (docs/telemetry.md). This module turns that record
+into the soak's figures: memory at the start, end and peak with its growth against its own
+noise, missed control ticks, the frame-to-setpoint p99 per window, the setpoint intervals the
+autopilot saw per window, and the runtime's log volume.
 
 The runtime's p99 is over its last 1024 frames (about 51 s at 20 Hz), so the last stats
 message of each window stands for that window.
@@ -98,28 +98,36 @@ def linear_fit(xs: Sequence[float], ys: Sequence[float]) -> tuple[float, float, 
 
 def memory(rss: Sequence[dict[str, Any]], ready_s: float) -> dict[str, Any]:
     """Resident memory from the moment the runtime was ready (``ready_s``, session time)
-    to the end: start, end, peak, and growth against noise.
+    to the end: start, end, peak, and growth against noise, of the whole resident set
+    (``rss_*``) and of its anonymous pages (``anon_*``).
+
+    A leak grows the anonymous pages: heap and stacks. The resident set also holds the mapped
+    library and model pages, which the kernel drops under memory pressure and reads back on
+    use, so on a shared machine it can shrink by tens of MB without the runtime freeing
+    anything.
 
     Growth is the mean of the last tenth of the samples minus the mean of the first tenth;
     noise is the sd of the samples around their straight-line fit.
     """
     flying = [s for s in rss if s["session_s"] >= ready_s]
-    times = [s["session_s"] for s in flying]
-    mb = [s["rss_kib"] / 1024.0 for s in flying]
-    if not mb:
+    if not flying:
         raise FlightError("the soak recorded no resident-memory samples after start-up")
-    tenth = max(1, len(mb) // 10)
-    slope, _, noise = linear_fit([t / 60.0 for t in times], mb)
-    return {
-        "rss_start_mb": mb[0],
-        "rss_end_mb": mb[-1],
-        "rss_max_mb": max(mb),
-        "rss_min_mb": min(mb),
-        "rss_growth_mb": sum(mb[-tenth:]) / tenth - sum(mb[:tenth]) / tenth,
-        "rss_noise_mb": noise,
-        "rss_slope_mb_per_min": slope,
-        "rss_samples": len(mb),
-    }
+    minutes = [s["session_s"] / 60.0 for s in flying]
+    tenth = max(1, len(flying) // 10)
+    figures: dict[str, Any] = {"rss_samples": len(flying)}
+    for prefix, key in (("rss", "rss_kib"), ("anon", "anon_kib")):
+        mb = [s[key] / 1024.0 for s in flying]
+        slope, _, noise = linear_fit(minutes, mb)
+        figures |= {
+            f"{prefix}_start_mb": mb[0],
+            f"{prefix}_end_mb": mb[-1],
+            f"{prefix}_max_mb": max(mb),
+            f"{prefix}_min_mb": min(mb),
+            f"{prefix}_growth_mb": sum(mb[-tenth:]) / tenth - sum(mb[:tenth]) / tenth,
+            f"{prefix}_noise_mb": noise,
+            f"{prefix}_slope_mb_per_min": slope,
+        }
+    return figures
 
 
 def latency_windows(stats: Sequence[dict[str, Any]], window_s: float) -> list[dict[str, Any]]:
@@ -226,6 +234,10 @@ def markdown(result: dict[str, Any]) -> str:
         f"{result['rss_end_mb']:.1f} MB at the end, {result['rss_max_mb']:.1f} MB at peak; "
         f"growth {result['rss_growth_mb']:+.2f} MB against noise (sd) "
         f"{result['rss_noise_mb']:.2f} MB, slope {result['rss_slope_mb_per_min']:+.3f} MB/min.",
+        f"- Anonymous memory (heap and stacks): {result['anon_start_mb']:.1f} MB at the start, "
+        f"{result['anon_end_mb']:.1f} MB at the end; growth {result['anon_growth_mb']:+.2f} MB "
+        f"against noise (sd) {result['anon_noise_mb']:.2f} MB, "
+        f"slope {result['anon_slope_mb_per_min']:+.3f} MB/min.",
         f"- Missed control ticks: {result['missed_ticks']} of {result['control_ticks']} "
         f"({result['missed_tick_pct']:.3f} %).",
         f"- Frame-to-setpoint p99: worst window {result['p99_latency_ms']:.1f} ms; "

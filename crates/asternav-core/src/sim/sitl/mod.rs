@@ -209,6 +209,9 @@ pub struct RssSample {
     pub pid: u32,
     /// `VmRSS` of `/proc/PID/status`, KiB.
     pub rss_kib: u64,
+    /// `RssAnon` of `/proc/PID/status`, KiB: the heap and stacks, without the mapped
+    /// library and model pages that the kernel may drop and read back under memory pressure.
+    pub anon_kib: u64,
 }
 
 /// One `<prefix>/stats` message of the runtime.

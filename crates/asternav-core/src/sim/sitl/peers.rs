@@ -343,11 +343,12 @@ impl Monitor {
                     if Instant::now() >= next {
                         next += period;
                         let process = pid.load(Ordering::Acquire);
-                        if let Some(rss_kib) = resident_kib(process) {
+                        if let Some((rss_kib, anon_kib)) = resident_kib(process) {
                             lock(&rss).push(RssSample {
                                 session_s: session_start.elapsed().as_secs_f64(),
                                 pid: process,
                                 rss_kib,
+                                anon_kib,
                             });
                         }
                     }
@@ -371,14 +372,17 @@ impl Monitor {
     }
 }
 
-/// `VmRSS` of a live process, KiB.
-fn resident_kib(pid: u32) -> Option<u64> {
+/// `VmRSS` and `RssAnon` of a live process, KiB.
+fn resident_kib(pid: u32) -> Option<(u64, u64)> {
     if pid == 0 {
         return None;
     }
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|line| line.starts_with("VmRSS:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
+    let field = |name: &str| -> Option<u64> {
+        let line = status.lines().find(|line| line.starts_with(name))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    };
+    Some((field("VmRSS:")?, field("RssAnon:")?))
 }
 
 /// A second Zenoh peer publishing garbage on the camera key.
@@ -512,8 +516,10 @@ mod tests {
 
     #[test]
     fn resident_memory_of_this_process_is_read() {
-        let kib = resident_kib(std::process::id()).unwrap();
+        let (kib, anon_kib) = resident_kib(std::process::id()).unwrap();
         assert!(kib > 100, "{kib} KiB");
+        // Anonymous pages are a part of the resident set, and this test's heap is among them.
+        assert!(0 < anon_kib && anon_kib <= kib, "{anon_kib} of {kib} KiB");
         assert_eq!(resident_kib(0), None);
     }
 }
