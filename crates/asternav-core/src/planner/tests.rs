@@ -155,6 +155,83 @@ fn sidesteps_are_held_to_what_the_view_has_covered_and_a_turning_planner_turns_t
     assert!(plan.target.right_mps > 0.55, "{plan:?}");
 }
 
+#[test]
+fn while_flying_forward_sidesteps_stay_in_the_space_recent_frames_showed_free() {
+    let config = PlannerConfig {
+        lateral_within_seen: true,
+        ..PlannerConfig::default()
+    };
+    let map = left_half_at_1_2_m();
+    let forward: f64 = 0.5 * (1.0 - 0.75 * 0.5);
+    // Just started, no frame has shown the space beside the body: the push to the right
+    // waits while the vehicle flies on.
+    let mut fresh = Planner::new(config.clone(), intrinsics()).unwrap();
+    let plan = fresh.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    assert_eq!(plan.target.right_mps, 0.0, "{plan:?}");
+    assert!(close(plan.target.forward_mps, forward, 1e-6), "{plan:?}");
+    // After 3 s in the open the frames have shown the space beside it, out to x/z = 0.32
+    // from up to 1.4 m back, so only the hold to the view's wedge is left.
+    let mut flown = Planner::new(config.clone(), intrinsics()).unwrap();
+    let open = depth_map(open_scene(), 0.05);
+    for _ in 0..60 {
+        flown.plan(PlannerInput::Depth(&open), 0.05).unwrap();
+    }
+    let plan = flown.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    assert!(
+        close(plan.target.right_mps, forward * 0.32 + 0.1, 1e-6),
+        "{plan:?}"
+    );
+    // Braked 0.3 m before the obstacle, the vehicle still edges aside at a tenth of the
+    // lateral limit: hovering there would never show it more.
+    let mut near = open_scene();
+    near.slice_mut(s![.., ..32]).fill(0.3);
+    let plan = fresh
+        .plan(PlannerInput::Depth(&depth_map(near, 0.0)), 0.05)
+        .unwrap();
+    assert_eq!(plan.target.forward_mps, 0.0, "{plan:?}");
+    assert!(close(plan.target.right_mps, 0.1, 1e-6), "{plan:?}");
+}
+
+#[test]
+fn a_frame_shows_each_column_free_up_to_its_nearest_point_within_the_height_band() {
+    // 64 × 48 px sample every second pixel from 1: rows 1, 3, …, 47 at (v − 23.5)/100.
+    let planner = Planner::new(PlannerConfig::default(), intrinsics()).unwrap();
+    let mut depth = open_scene();
+    depth.slice_mut(s![.., ..32]).fill(1.2);
+    depth[[23, 45]] = 0.8;
+    // 0.235 × 1.5 m = 0.35 m below the camera: outside the 0.3 m band.
+    depth[[47, 41]] = 1.5;
+    // No depth on the camera's row leaves its column unknown; at the top row, 0.225 × 2 m
+    // above the camera, no depth says nothing about the band.
+    depth[[23, 49]] = f32::NAN;
+    depth[[1, 51]] = f32::NAN;
+    let map = depth_map(depth, 0.0);
+    let free = |column| planner.free_along_column(PlannerInput::Depth(&map), column);
+    // The open 3 m counts as free only to memory_range_m.
+    let expected = [
+        (1, 1.2),
+        (31, 1.2),
+        (33, 2.0),
+        (41, 2.0),
+        (45, 0.8),
+        (49, 0.0),
+        (51, 2.0),
+    ];
+    for (column, free_m) in expected {
+        assert!(
+            (free(column) - free_m).abs() < 1e-6,
+            "column {column}: {}",
+            free(column)
+        );
+    }
+    // A DoG mask knows only that a background pixel lies beyond Z_F.
+    let mut mask = Array2::from_elem((48, 64), false);
+    mask[[23, 5]] = true;
+    mask[[47, 7]] = true;
+    let free = |column| planner.free_along_column(PlannerInput::Foreground(mask.view()), column);
+    assert_eq!((free(5), free(7), free(9)), (0.0, 1.5, 1.5));
+}
+
 /// A planner turning at 2/s per radian whose nose is `heading_rad` right of its course.
 fn turned_planner(heading_rad: f64) -> Planner {
     let config = PlannerConfig {
