@@ -4,8 +4,7 @@
 //! at 1.5–2 m over the right third, flown at cruise, so the memory holds the points leaving
 //! the view and the odometry has edges to align; last, the same turning toward its dodges
 //! (`yaw_gain_per_s` 0.7), so the memory and the odometry turn too; and the default without
-//! its sidesteps held to the view (`lateral_within_view` off), the hold's cost; and the
-//! default with its sidesteps held to the seen space too (`lateral_within_seen`). Run with
+//! its sidesteps held to the view (`lateral_within_view` off), the hold's cost. Run with
 //! `cargo bench -p asternav-core --bench planner`.
 
 #![allow(clippy::expect_used)]
@@ -48,26 +47,17 @@ fn planner_per_frame(c: &mut Criterion) {
     let intrinsics = Intrinsics::from_camera(&Camera::default());
     let frames = frames(&intrinsics);
     let mut group = c.benchmark_group("planner_384x288");
-    let held = (true, false);
-    for (
-        name,
-        memory_s,
-        visual_odometry,
-        (lateral_within_view, lateral_within_seen),
-        yaw_gain_per_s,
-    ) in [
-        ("memory_off_baseline", 0.0, false, held, 0.0),
-        ("memory_3s", 3.0, false, held, 0.0),
-        ("memory_3s_odometry", 3.0, true, held, 0.0),
-        ("memory_3s_odometry_turning", 3.0, true, held, 0.7),
-        ("memory_3s_odometry_unheld", 3.0, true, (false, false), 0.0),
-        ("memory_3s_odometry_seen", 3.0, true, (true, true), 0.0),
+    for (name, memory_s, visual_odometry, lateral_within_view, yaw_gain_per_s) in [
+        ("memory_off_baseline", 0.0, false, true, 0.0),
+        ("memory_3s", 3.0, false, true, 0.0),
+        ("memory_3s_odometry", 3.0, true, true, 0.0),
+        ("memory_3s_odometry_turning", 3.0, true, true, 0.7),
+        ("memory_3s_odometry_unheld", 3.0, true, false, 0.0),
     ] {
         let config = PlannerConfig {
             memory_s,
             visual_odometry,
             lateral_within_view,
-            lateral_within_seen,
             yaw_gain_per_s,
             ..PlannerConfig::default()
         };

@@ -41,9 +41,6 @@
 //! The view covers a narrow wedge ahead, so the planner moves sideways only as fast as
 //! that wedge has covered the way (`lateral_within_view`): a faster sidestep carries the
 //! body into space no frame has shown.
-//! With `lateral_within_seen` it also holds each sidestep, while flying forward, to the
-//! space that recent frames showed free or that the body flew through
-//! ([`memory::SeenSpace`]), which knows the space hidden behind a nearer obstacle.
 //!
 //! The nose holds the start heading unless `yaw_gain_per_s` turns it toward the commanded
 //! motion. A turning planner dead-reckons its heading from its own turn commands, pulls
@@ -59,9 +56,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::depth::DepthMap;
 use crate::optics::Camera;
-use memory::{
-    ObstacleMemory, SIDE_LOOKAHEAD_S, SIDE_STOP_TIME_S, SIDE_SWEEP_AHEAD_M, SampleGrid, SeenSpace,
-};
+use memory::{ObstacleMemory, SIDE_LOOKAHEAD_S, SIDE_SWEEP_AHEAD_M, SampleGrid};
 use odometry::Odometry;
 
 /// Why the planner refused a configuration or an input.
@@ -268,12 +263,6 @@ pub struct PlannerConfig {
     /// beside the ±11° view that no frame has shown (docs/flight.md, "Sidesteps within the
     /// view").
     pub lateral_within_view: bool,
-    /// While flying forward, hold each sidestep to the space that recent frames showed free
-    /// at the vehicle's height, or that its body flew through ([`memory::SeenSpace`]), so
-    /// that the body's flank can stop within [`memory::SIDE_STOP_TIME_S`] before it enters
-    /// space no frame showed: beside the view, or behind a nearer obstacle. Braked, the
-    /// vehicle may still edge aside as `lateral_within_view` allows. Needs `memory_s` > 0.
-    pub lateral_within_seen: bool,
     /// Turn rate per radian between the nose and the commanded velocity's direction, 1/s,
     /// [0, 20]: the camera turns to look where the vehicle goes, and the cruise pulls back
     /// along the start heading. 0, the default, never turns: the nose keeps the start
@@ -306,7 +295,6 @@ impl Default for PlannerConfig {
             visual_odometry: true,
             odometry_range_m: 2.4,
             lateral_within_view: true,
-            lateral_within_seen: false,
             yaw_gain_per_s: 0.0,
             max_yaw_rate_radps: 1.0,
         }
@@ -614,8 +602,6 @@ struct Scene {
     brake: bool,
     /// Largest lateral speeds (left, right) that the remembered obstacles allow, m/s.
     lateral_limits_mps: (f64, f64),
-    /// How far (left, right) the body can move within the seen space, m.
-    seen_reach_m: (f64, f64),
 }
 
 /// The cautious depth of a valid pixel (depth finite and > 0, sigma finite and ≥ 0), m;
@@ -660,8 +646,6 @@ pub struct Planner {
     memory: ObstacleMemory,
     /// The pixels of each frame the memory remembers.
     memory_grid: SampleGrid,
-    /// The space recent frames showed free, with `lateral_within_seen`.
-    seen: SeenSpace,
     /// The estimated error of the vehicle's motion against the commands.
     odometry: Odometry,
 }
@@ -684,7 +668,6 @@ impl Planner {
         let slopes = |len: usize, centre: f64, focal: f64| -> Vec<f64> {
             (0..len).map(|i| (i as f64 - centre) / focal).collect()
         };
-        let memory_grid = SampleGrid::new(intrinsics.width_px, intrinsics.height_px);
         Ok(Self {
             column_slope: slopes(intrinsics.width_px, intrinsics.cx_px, intrinsics.fx_px),
             row_slope: slopes(intrinsics.height_px, intrinsics.cy_px, intrinsics.fy_px),
@@ -704,10 +687,7 @@ impl Planner {
                 / intrinsics.fx_px)
                 .max(0.0),
             memory: ObstacleMemory::default(),
-            seen: SeenSpace::new(&memory_grid, |column| {
-                (column as f64 - intrinsics.cx_px) / intrinsics.fx_px
-            }),
-            memory_grid,
+            memory_grid: SampleGrid::new(intrinsics.width_px, intrinsics.height_px),
             odometry: Odometry::default(),
             config,
             intrinsics,
@@ -741,7 +721,6 @@ impl Planner {
         self.earlier_yaw_radps = 0.0;
         self.modelled_yaw_radps = 0.0;
         self.memory.clear();
-        self.seen.clear();
         self.odometry.clear();
     }
 
@@ -785,14 +764,12 @@ impl Planner {
         }
         let turned_rad = self.turn(f64::from(dt_s));
         let moved_m = self.dead_reckon(input, turned_rad, f64::from(dt_s));
-        let (lateral_limits_mps, seen_reach_m) =
-            self.recall(input, moved_m, turned_rad, f64::from(dt_s));
+        let lateral_limits_mps = self.recall(input, moved_m, turned_rad, f64::from(dt_s));
         let mut scene = match input {
             PlannerInput::Depth(map) => self.depth_scene(map),
             PlannerInput::Foreground(mask) => self.foreground_scene(&mask),
         };
         scene.lateral_limits_mps = lateral_limits_mps;
-        scene.seen_reach_m = seen_reach_m;
         let target = self.target(&scene);
         let yaw_target = self.yaw_rate_toward(target);
         let command = self.smooth_and_limit(target, f64::from(dt_s));
@@ -888,20 +865,17 @@ impl Planner {
     /// Moves the remembered obstacles by `moved` (camera frame, m) and turns them by
     /// `turned_rad` over `dt_s`, forgets the expired ones and those this frame's samples
     /// replace, takes the lateral speed limits from the rest, then remembers this frame's
-    /// near points. With `lateral_within_seen` it moves the seen space the same way, adds
-    /// this frame's view and measures how far the body can move into it. Returns the
-    /// limits (left, right), m/s, and the reach (left, right), m.
+    /// near points. Returns the limits (left, right), m/s.
     fn recall(
         &mut self,
         input: PlannerInput<'_>,
         moved: [f64; 3],
         turned_rad: f64,
         dt_s: f64,
-    ) -> ((f64, f64), (f64, f64)) {
+    ) -> (f64, f64) {
         let config = &self.config;
-        let unlimited = (f64::INFINITY, f64::INFINITY);
         if config.memory_s == 0.0 {
-            return (unlimited, unlimited);
+            return (f64::INFINITY, f64::INFINITY);
         }
         let (intrinsics, grid) = (&self.intrinsics, &self.memory_grid);
         self.memory
@@ -917,73 +891,22 @@ impl Planner {
             .memory
             .side_gaps(config.side_clearance_m, ahead_m)
             .speed_limits_mps(config.side_clearance_m);
-        let depth_at = |row: usize, column: usize| match input {
-            PlannerInput::Depth(map) => {
-                let depth_m = f64::from(map.depth_m[[row, column]]);
-                (depth_m.is_finite() && depth_m > 0.0).then_some(depth_m)
-            }
-            PlannerInput::Foreground(mask) => {
-                mask[[row, column]].then_some(config.foreground_depth_m)
-            }
-        };
         for (row, column) in grid.pixels() {
-            if let Some(depth_m) = depth_at(row, column).filter(|&z| z < config.memory_range_m) {
+            let depth_m = match input {
+                PlannerInput::Depth(map) => {
+                    let depth_m = f64::from(map.depth_m[[row, column]]);
+                    (depth_m.is_finite() && depth_m > 0.0).then_some(depth_m)
+                }
+                PlannerInput::Foreground(mask) => {
+                    mask[[row, column]].then_some(config.foreground_depth_m)
+                }
+            };
+            if let Some(depth_m) = depth_m.filter(|&z| z < config.memory_range_m) {
                 let point = intrinsics.back_project(column as f64, row as f64, depth_m);
                 self.memory.remember(point);
             }
         }
-        if !config.lateral_within_seen {
-            return (limits, unlimited);
-        }
-        self.seen.advance(moved, turned_rad, dt_s, config.memory_s);
-        let free_m = grid
-            .columns()
-            .map(|column| self.free_along_column(input, column))
-            .collect();
-        self.seen.add(free_m);
-        let reach_m = (
-            self.seen.reach_m(false, ahead_m),
-            self.seen.reach_m(true, ahead_m),
-        );
-        (limits, reach_m)
-    }
-
-    /// How far this frame shows free space along a sampled column within
-    /// `side_clearance_m` of the camera's height, m: up to the nearest point it shows
-    /// within that band, at most `memory_range_m` (in depth mode) or Z_F (a DoG mask knows
-    /// only what lies beyond Z_F, so a foreground pixel leaves its column unknown). A
-    /// pixel with no depth in rows the band reaches leaves the column unknown too.
-    fn free_along_column(&self, input: PlannerInput<'_>, column: usize) -> f64 {
-        let config = &self.config;
-        let band_m = config.side_clearance_m;
-        let rows = self.memory_grid.rows();
-        match input {
-            PlannerInput::Depth(map) => {
-                let range_m = config.memory_range_m;
-                rows.fold(range_m, |free_m, row| {
-                    let depth_m = f64::from(map.depth_m[[row, column]]);
-                    let slope = self.row_slope[row].abs();
-                    if depth_m.is_finite() && depth_m > 0.0 {
-                        if slope * depth_m <= band_m {
-                            free_m.min(depth_m)
-                        } else {
-                            free_m
-                        }
-                    } else if slope * range_m <= band_m {
-                        0.0
-                    } else {
-                        free_m
-                    }
-                })
-            }
-            PlannerInput::Foreground(mask) => {
-                let range_m = config.foreground_depth_m;
-                let blocked = rows.into_iter().any(|row| {
-                    mask[[row, column]] && self.row_slope[row].abs() * range_m <= band_m
-                });
-                if blocked { 0.0 } else { range_m }
-            }
-        }
+        limits
     }
 
     fn depth_scene(&mut self, map: &DepthMap) -> Scene {
@@ -995,7 +918,6 @@ impl Planner {
             nearest_m: None,
             brake: false,
             lateral_limits_mps: (f64::INFINITY, f64::INFINITY),
-            seen_reach_m: (f64::INFINITY, f64::INFINITY),
         };
         let mut free_pixels = 0usize;
         let mut nearest_central_m = f64::INFINITY;
@@ -1066,7 +988,6 @@ impl Planner {
             nearest_m: None,
             brake: false,
             lateral_limits_mps: (f64::INFINITY, f64::INFINITY),
-            seen_reach_m: (f64::INFINITY, f64::INFINITY),
         };
         // PeAR steers only when the way ahead is blocked. The DoG mask of a face that fills
         // the view can still leave a speck of free pixels (12, at the bottom edge, in a
@@ -1188,17 +1109,14 @@ impl Planner {
     /// The frame's command (FRD) within the limits: cruise slowed by the blocked centre (zero
     /// when braking), plus the dodge scaled down as a whole (keeping its direction) to fit
     /// the lateral and vertical limits, held to what the view has covered
-    /// ([`Self::within_view`]) and to the seen space ([`Self::within_seen`]), then to what
-    /// the remembered obstacles beside the vehicle allow (see [`Self::beside_remembered`]),
-    /// less the estimated lateral velocity error while flying forward.
+    /// ([`Self::within_view`]), then to what the remembered obstacles beside
+    /// the vehicle allow (see [`Self::beside_remembered`]), less the estimated lateral
+    /// velocity error while flying forward.
     fn target(&self, scene: &Scene) -> [f64; 3] {
         let [forward_mps, right_mps, down_mps] = self.view_target(scene);
-        let seen_mps = self.within_seen(forward_mps, scene.seen_reach_m);
-        let right_mps = self
-            .within_view(forward_mps, right_mps)
-            .clamp(-seen_mps.0, seen_mps.1);
+        let right_mps = self.within_view(forward_mps, right_mps);
         let (forward_mps, right_mps) =
-            self.beside_remembered(forward_mps, right_mps, scene.lateral_limits_mps, seen_mps);
+            self.beside_remembered(forward_mps, right_mps, scene.lateral_limits_mps);
         // Braked, the vehicle sweeps no new space ahead, and the drift is what slides it off
         // the centre of a face that fills the view (docs/flight.md), so only a vehicle
         // flying forward holds its track.
@@ -1214,30 +1132,23 @@ impl Planner {
     /// The remembered obstacles' say over a command: with `limits` (left, right) from
     /// [`memory::SideGaps::speed_limits_mps`], the lateral speed must lie in
     /// [−left, right], which a remembered obstacle inside the clearance turns into a
-    /// minimum speed away from it; the seen space's limits `seen` (left, right) hold it
-    /// too. When these leave no such speed (obstacles inside the clearance on both sides,
-    /// or one with unseen space beyond the way away from it), the vehicle stops and
-    /// centres between them, edging into unseen space no faster than [`WEAK_DODGE_SHARE`]
-    /// of `max_lateral_mps`.
+    /// minimum speed away from it. When obstacles inside the clearance on both sides leave
+    /// no such speed, the vehicle stops and centres between them.
     fn beside_remembered(
         &self,
         forward_mps: f64,
         right_mps: f64,
         (left_limit, right_limit): (f64, f64),
-        (left_seen, right_seen): (f64, f64),
     ) -> (f64, f64) {
         let max_lateral_mps = self.config.max_lateral_mps;
-        let (lowest, highest) = (-left_limit.min(left_seen), right_limit.min(right_seen));
+        let (lowest, highest) = (-left_limit, right_limit);
         if lowest <= highest {
             let right_mps = right_mps
                 .clamp(lowest, highest)
                 .clamp(-max_lateral_mps, max_lateral_mps);
             (forward_mps, right_mps)
         } else {
-            let edge_mps = WEAK_DODGE_SHARE * max_lateral_mps;
-            let centring_mps = (0.5 * (lowest + highest))
-                .clamp(-left_seen.max(edge_mps), right_seen.max(edge_mps))
-                .clamp(-max_lateral_mps, max_lateral_mps);
+            let centring_mps = (0.5 * (lowest + highest)).clamp(-max_lateral_mps, max_lateral_mps);
             (0.0, centring_mps)
         }
     }
@@ -1252,17 +1163,6 @@ impl Planner {
         let reach_mps =
             forward_mps.max(0.0) * self.view_slope + WEAK_DODGE_SHARE * config.max_lateral_mps;
         right_mps.clamp(-reach_mps, reach_mps)
-    }
-
-    /// The largest lateral speeds (left, right), m/s, that stop the body within
-    /// `seen_reach_m` (left, right) in [`SIDE_STOP_TIME_S`], with `lateral_within_seen`
-    /// while flying forward; unlimited otherwise.
-    fn within_seen(&self, forward_mps: f64, (left_m, right_m): (f64, f64)) -> (f64, f64) {
-        if self.config.lateral_within_seen && forward_mps > 0.0 {
-            (left_m / SIDE_STOP_TIME_S, right_m / SIDE_STOP_TIME_S)
-        } else {
-            (f64::INFINITY, f64::INFINITY)
-        }
     }
 
     /// The turn rate that brings the nose onto the direction of `target` (FRD m/s), rad/s:

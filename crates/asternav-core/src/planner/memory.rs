@@ -21,11 +21,6 @@
 //! toward that side so the vehicle stops `side_clearance_m` short of it, and moves away
 //! from a point already nearer than that, which the view-driven dodge stopped pushing
 //! against when it left the view.
-//!
-//! The memory knows only what the frames showed. This module also owns the other half of
-//! that knowledge, the [`SeenSpace`]: the poses of recent frames and how far each sampled
-//! column showed free space, from which the planner tells space that a frame showed free
-//! from space that no frame showed (beside the view, or behind a nearer obstacle).
 
 use std::collections::VecDeque;
 use std::ops::RangeInclusive;
@@ -88,20 +83,6 @@ impl SampleGrid {
             range.clone().into_iter().flatten().step_by(self.step)
         };
         along(&self.rows).flat_map(move |row| along(&self.columns).map(move |column| (row, column)))
-    }
-
-    /// The sampled rows, top to bottom.
-    pub fn rows(&self) -> impl Iterator<Item = usize> + '_ {
-        self.rows.clone().into_iter().flatten().step_by(self.step)
-    }
-
-    /// The sampled columns, left to right.
-    pub fn columns(&self) -> impl Iterator<Item = usize> + '_ {
-        self.columns
-            .clone()
-            .into_iter()
-            .flatten()
-            .step_by(self.step)
     }
 
     /// Whether the image position (column, row), in pixels, lies between the outermost
@@ -225,154 +206,6 @@ impl SideGaps {
     }
 }
 
-/// The 210 mm drone's radius, m.
-pub const BODY_RADIUS_M: f64 = 0.105;
-
-/// How far beside the vehicle's body the seen space is searched, m: a reach of this much
-/// already allows `max_lateral_mps` of 1 m/s over [`SIDE_STOP_TIME_S`].
-pub const SEEN_SEARCH_M: f64 = 0.5;
-
-/// The steps in which the seen space beside the body is searched, m.
-const SEEN_STEP_M: f64 = 0.02;
-
-/// The steps along the vehicle's length in which the body's flank is tested, m.
-const FLANK_STEP_M: f64 = 0.05;
-
-/// One recent frame's view of the space at the camera's height, for [`SeenSpace`].
-#[derive(Debug, Clone, PartialEq)]
-struct PastView {
-    /// Where the camera was, (x, z) in the newest camera frame, m.
-    origin_m: [f64; 2],
-    /// Its optical axis then, a unit (x, z) in the newest camera frame.
-    axis: [f64; 2],
-    /// Time since the frame, s.
-    age_s: f64,
-    /// Per sampled column, left to right: how far along it the frame showed free space
-    /// within the height band, m (0 where it showed nothing).
-    free_m: Vec<f64>,
-}
-
-/// The space recent frames have shown free at the vehicle's height, and the space its body
-/// has flown through: where a sidestep can go without entering space that no frame showed.
-///
-/// The view is ±11° wide, and an obstacle it never showed (beside the course, or hidden
-/// behind a nearer one) is not in the [`ObstacleMemory`]; only the space the frames did show
-/// free is known to be free. Each frame adds its camera's pose and, per sampled column, how
-/// far the column showed free space within the height band. The views move and turn with
-/// the vehicle like the remembered points, and are forgotten after the same time.
-#[derive(Debug, Clone)]
-pub struct SeenSpace {
-    /// x/z of each sampled column's ray, increasing; evenly spaced.
-    column_slopes: Vec<f64>,
-    /// Oldest first.
-    views: VecDeque<PastView>,
-}
-
-impl SeenSpace {
-    /// Seen space for frames sampled on `columns` (the [`SampleGrid`]'s), whose rays have
-    /// the slopes `slope(column)`.
-    pub fn new(grid: &SampleGrid, slope: impl Fn(usize) -> f64) -> Self {
-        Self {
-            column_slopes: grid.columns().map(slope).collect(),
-            views: VecDeque::new(),
-        }
-    }
-
-    /// Forgets every view.
-    pub fn clear(&mut self) {
-        self.views.clear();
-    }
-
-    /// The vehicle moved by `displacement_m` and turned right by `turned_rad` over `dt_s`
-    /// (as [`ObstacleMemory::advance`]); views older than `keep_s` are forgotten.
-    pub fn advance(&mut self, displacement_m: [f64; 3], turned_rad: f64, dt_s: f64, keep_s: f64) {
-        let turn = RightTurn::by(turned_rad);
-        self.views.retain_mut(|view| {
-            let [x, _, z] =
-                turn.after_moving([view.origin_m[0], 0.0, view.origin_m[1]], displacement_m);
-            let [axis_x, _, axis_z] = turn.apply([view.axis[0], 0.0, view.axis[1]]);
-            view.origin_m = [x, z];
-            view.axis = [axis_x, axis_z];
-            view.age_s += dt_s;
-            view.age_s <= keep_s
-        });
-    }
-
-    /// Adds the newest frame's view: `free_m` per sampled column, as [`Self::new`]'s.
-    /// At [`MAX_VIEWS`] the oldest goes.
-    pub fn add(&mut self, free_m: Vec<f64>) {
-        debug_assert_eq!(free_m.len(), self.column_slopes.len());
-        if self.views.len() >= MAX_VIEWS {
-            self.views.pop_front();
-        }
-        self.views.push_back(PastView {
-            origin_m: [0.0, 0.0],
-            axis: [0.0, 1.0],
-            age_s: 0.0,
-            free_m,
-        });
-    }
-
-    /// Whether the point (x, z) at the camera's height (newest camera frame, m) is known
-    /// free: the body flew through it, or a view showed it free.
-    pub fn is_seen(&self, [x, z]: [f64; 2]) -> bool {
-        self.views.iter().rev().any(|view| {
-            let (dx, dz) = (x - view.origin_m[0], z - view.origin_m[1]);
-            if dx.hypot(dz) <= BODY_RADIUS_M {
-                return true;
-            }
-            let [axis_x, axis_z] = view.axis;
-            let depth_m = dx * axis_x + dz * axis_z;
-            let lateral_m = dx * axis_z - dz * axis_x;
-            depth_m > 0.0 && self.free_along(&view.free_m, lateral_m / depth_m) >= depth_m
-        })
-    }
-
-    /// How far a view showed free space along the ray of slope `slope`: the lesser of the
-    /// two sampled columns either side of it; none beyond the outermost.
-    fn free_along(&self, free_m: &[f64], slope: f64) -> f64 {
-        let (Some(&first), Some(&last)) = (self.column_slopes.first(), self.column_slopes.last())
-        else {
-            return 0.0;
-        };
-        if !(first..=last).contains(&slope) {
-            return 0.0;
-        }
-        if free_m.len() == 1 {
-            return free_m[0];
-        }
-        let at = (slope - first) / (last - first) * (free_m.len() - 1) as f64;
-        let (below, above) = (
-            at.floor() as usize,
-            (at.ceil() as usize).min(free_m.len() - 1),
-        );
-        free_m[below].min(free_m[above])
-    }
-
-    /// How far the vehicle can move toward one side (`to_right`, else left) with its body's
-    /// flank, from [`BODY_RADIUS_M`] behind to `ahead_m` ahead, staying in known-free space,
-    /// m, in [`SEEN_STEP_M`] steps up to [`SEEN_SEARCH_M`].
-    pub fn reach_m(&self, to_right: bool, ahead_m: f64) -> f64 {
-        let sign = if to_right { 1.0 } else { -1.0 };
-        let flank_steps = ((ahead_m + BODY_RADIUS_M) / FLANK_STEP_M).ceil().max(1.0) as usize;
-        let flank = |x: f64| {
-            (0..=flank_steps).all(|step| {
-                let z =
-                    -BODY_RADIUS_M + (ahead_m + BODY_RADIUS_M) * step as f64 / flank_steps as f64;
-                self.is_seen([x, z])
-            })
-        };
-        let steps = (SEEN_SEARCH_M / SEEN_STEP_M).round() as usize;
-        (1..=steps)
-            .take_while(|&step| flank(sign * (BODY_RADIUS_M + step as f64 * SEEN_STEP_M)))
-            .last()
-            .map_or(0.0, |step| step as f64 * SEEN_STEP_M)
-    }
-}
-
-/// The most views [`SeenSpace`] keeps: 6.4 s at 20 Hz, more than the default 3 s memory.
-pub const MAX_VIEWS: usize = 128;
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -475,82 +308,6 @@ mod tests {
         let (left, right) = gaps.speed_limits_mps(0.3);
         assert!((left - 0.6).abs() < 1e-12 && (right - 0.8).abs() < 1e-12);
         assert!((gaps.speed_limits_mps(0.65).0 + 0.1).abs() < 1e-12);
-    }
-
-    /// Seen space for a three-column grid whose rays run at x/z = −0.19, 0 and 0.19: the
-    /// ±11° view.
-    fn three_column_space() -> SeenSpace {
-        SeenSpace::new(&SampleGrid::new(3, 2), |column| {
-            (column as f64 - 1.0) * 0.19
-        })
-    }
-
-    #[test]
-    fn a_view_shows_its_wedge_free_up_to_what_it_saw_and_the_body_its_own_disc() {
-        let mut seen = three_column_space();
-        // The left column saw a trunk 0.5 m away, the others nothing within 2 m.
-        seen.add(vec![0.5, 2.0, 2.0]);
-        assert!(
-            seen.is_seen([0.1, 1.0]),
-            "x/z 0.1, inside the wedge, 1 m of 2"
-        );
-        assert!(!seen.is_seen([0.3, 1.0]), "x/z 0.3, beside the wedge");
-        assert!(!seen.is_seen([0.1, 2.5]), "beyond what the column showed");
-        assert!(
-            !seen.is_seen([-0.15, 1.0]),
-            "x/z −0.15 lies between the columns of 0.5 m and 2 m: behind the trunk"
-        );
-        assert!(seen.is_seen([-0.05, 0.4]), "in front of the trunk");
-        assert!(
-            seen.is_seen([0.05, -0.05]),
-            "0.071 m from the camera, inside the body"
-        );
-        assert!(
-            !seen.is_seen([0.12, 0.0]),
-            "beside the body, outside the view"
-        );
-    }
-
-    #[test]
-    fn the_reach_beside_the_body_is_what_an_earlier_view_covered() {
-        let mut seen = three_column_space();
-        seen.add(vec![2.0; 3]);
-        // Nothing but the body's own disc is known beside it where it started.
-        assert_eq!(seen.reach_m(true, 0.15), 0.0);
-        // 1 m on, the flank's rearmost point, 0.105 m behind, lies 0.895 m ahead of the first
-        // view, whose edge there is 0.19 × 0.895 = 0.170 m out: the flank at 0.105 + d m
-        // stays inside for d = 0.06 and leaves it at 0.08.
-        seen.advance([0.0, 0.0, 1.0], 0.0, 0.5, 3.0);
-        seen.add(vec![2.0; 3]);
-        assert!((seen.reach_m(true, 0.15) - 0.06).abs() < 1e-12);
-        assert!((seen.reach_m(false, 0.15) - 0.06).abs() < 1e-12);
-        // A trunk the first view saw 0.95 m away on the right leaves that side nothing: the
-        // flank's front, 0.15 m ahead, lies 1.15 m from the first view, behind the trunk.
-        let mut blocked = three_column_space();
-        blocked.add(vec![2.0, 2.0, 0.95]);
-        blocked.advance([0.0, 0.0, 1.0], 0.0, 0.5, 3.0);
-        blocked.add(vec![2.0; 3]);
-        assert_eq!(blocked.reach_m(true, 0.15), 0.0);
-        assert!((blocked.reach_m(false, 0.15) - 0.06).abs() < 1e-12);
-        // Views older than keep_s are forgotten with what they showed.
-        seen.advance([0.0; 3], 0.0, 2.6, 3.0);
-        assert_eq!(seen.views.len(), 1);
-        assert_eq!(seen.reach_m(true, 0.15), 0.0);
-    }
-
-    #[test]
-    fn a_turn_to_the_right_swings_an_earlier_view_to_the_left() {
-        let mut seen = three_column_space();
-        seen.add(vec![2.0; 3]);
-        // A quarter turn right: what lay 1 m ahead and 0.1 m right (or left) now lies 1 m to
-        // the left and 0.1 m ahead (or behind).
-        seen.advance([0.0; 3], std::f64::consts::FRAC_PI_2, 0.05, 3.0);
-        assert!(seen.is_seen([-1.0, 0.1]));
-        assert!(seen.is_seen([-1.0, -0.1]));
-        assert!(
-            !seen.is_seen([0.1, 1.0]),
-            "ahead now is beside the old view"
-        );
     }
 
     #[test]

@@ -41,7 +41,6 @@ prop_compose! {
         visual_odometry in any::<bool>(),
         odometry_range_m in open_closed(0.0, 20.0),
         lateral_within_view in any::<bool>(),
-        lateral_within_seen in any::<bool>(),
         yaw_gain_per_s in prop_oneof![Just(0.0), closed(0.0, 20.0)],
         max_yaw_rate_radps in open_closed(0.0, 10.0),
     ) -> PlannerConfig {
@@ -66,7 +65,6 @@ prop_compose! {
             visual_odometry,
             odometry_range_m,
             lateral_within_view,
-            lateral_within_seen,
             yaw_gain_per_s,
             max_yaw_rate_radps,
         }
