@@ -144,7 +144,7 @@ def test_a_one_minute_soak_holds_memory_ticks_and_latency(tmp_path: Path) -> Non
     assert result["minutes"] >= 1.0
     # A debug build of the runtime with the shipped model: tens of MB, its heap not growing by
     # more than a few MB in a minute. The resident set is only held from above: on a busy CI
-    # machine it once fell 40 MB in the minute, which is the kernel's doing, not a leak.
+    # machine it once fell 40 MB in the minute, and a fall is no leak.
     assert 10 < result["rss_start_mb"] < 1000
     assert 0 < result["anon_start_mb"] <= result["rss_start_mb"]
     assert result["anon_growth_mb"] < 25, result
