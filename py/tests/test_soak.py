@@ -59,8 +59,7 @@ def hand_made_record() -> dict[str, Any]:
                     "session_s": 1.0 + 60.0 * i / 9,
                     "pid": 1,
                     "rss_kib": 1024 * (100 + (i >= 5)),
-                    # The mapped pages are dropped and read back; the heap grows 1 MB per
-                    # sample.
+                    # The heap grows 1 MB per sample.
                     "anon_kib": 1024 * (40 + i),
                 }
                 for i in range(10)
