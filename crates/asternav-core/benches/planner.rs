@@ -4,7 +4,8 @@
 //! at 1.5–2 m over the right third, flown at cruise, so the memory holds the points leaving
 //! the view and the odometry has edges to align; last, the same turning toward its dodges
 //! (`yaw_gain_per_s` 0.7), so the memory and the odometry turn too; and the default without
-//! its sidesteps held to the view (`lateral_within_view` off), the hold's cost. Run with
+//! its sidesteps held to the view (`lateral_within_view` off), the hold's cost, and without
+//! wide faces (`wide_face_depth_m` at Z_F), the cost of the pass that finds them. Run with
 //! `cargo bench -p asternav-core --bench planner`.
 
 #![allow(clippy::expect_used)]
@@ -47,19 +48,23 @@ fn planner_per_frame(c: &mut Criterion) {
     let intrinsics = Intrinsics::from_camera(&Camera::default());
     let frames = frames(&intrinsics);
     let mut group = c.benchmark_group("planner_384x288");
-    for (name, memory_s, visual_odometry, lateral_within_view, yaw_gain_per_s) in [
-        ("memory_off_baseline", 0.0, false, true, 0.0),
-        ("memory_3s", 3.0, false, true, 0.0),
-        ("memory_3s_odometry", 3.0, true, true, 0.0),
-        ("memory_3s_odometry_turning", 3.0, true, true, 0.7),
-        ("memory_3s_odometry_unheld", 3.0, true, false, 0.0),
+    let defaults = PlannerConfig::default();
+    let (z_f_m, wide_m) = (defaults.foreground_depth_m, defaults.wide_face_depth_m);
+    for (name, memory_s, visual_odometry, lateral_within_view, yaw_gain_per_s, wide_face_depth_m) in [
+        ("memory_off_baseline", 0.0, false, true, 0.0, wide_m),
+        ("memory_3s", 3.0, false, true, 0.0, wide_m),
+        ("memory_3s_odometry", 3.0, true, true, 0.0, wide_m),
+        ("memory_3s_odometry_turning", 3.0, true, true, 0.7, wide_m),
+        ("memory_3s_odometry_unheld", 3.0, true, false, 0.0, wide_m),
+        ("memory_3s_odometry_faces_off", 3.0, true, true, 0.0, z_f_m),
     ] {
         let config = PlannerConfig {
             memory_s,
             visual_odometry,
             lateral_within_view,
             yaw_gain_per_s,
-            ..PlannerConfig::default()
+            wide_face_depth_m,
+            ..defaults.clone()
         };
         let mut planner = Planner::new(config, intrinsics).expect("default planner");
         let mut next = 0;

@@ -199,6 +199,20 @@ pub struct PlannerConfig {
     /// camera's ±11° view is narrower, and a dodge that starts nearer than 1.5 m leaves too
     /// little room to clear the paper's 1.2 m boxes (docs/flight.md, "Z_F and caution").
     pub foreground_depth_m: f64,
+    /// Depth mode: a face wider than `wide_face_width_m` is foreground from this depth on,
+    /// m, [foreground_depth_m, 20]; equal to Z_F, faces are dodged as any obstacle. A trunk
+    /// is passed by a short sidestep, but a wall needs a climb or a long sidestep, and a box
+    /// top 0.21 m above the camera leaves the ±8.3° vertical view 1.44 m before the box
+    /// (docs/flight.md, "Wide faces from further").
+    pub wide_face_depth_m: f64,
+    /// Depth mode: how wide a row's run of pixels nearer than `wide_face_depth_m` must be,
+    /// at the run's nearest depth, to count as a face, m, (0, 20]. The default 0.5 m is
+    /// under the 0.58 m that the default camera's ±11° view spans at 1.5 m, so a face that
+    /// fills the view there counts, and over a 0.4 m trunk.
+    pub wide_face_width_m: f64,
+    /// Depth mode: a gap narrower than this, at the face's nearest depth, does not break a
+    /// face: the drone cannot pass it, m, [0, 20]. The default is the paper's 210 mm drone.
+    pub wide_face_gap_m: f64,
     /// Depth mode: how many standard deviations a depth is moved nearer before the Z_F test,
     /// so unsure pixels count as nearer, [0, 10]. AsterNet is least sure of dark and thin
     /// obstacles, so the caution is what has it dodge them in time.
@@ -277,6 +291,9 @@ impl Default for PlannerConfig {
         Self {
             forward_speed_mps: 0.5,
             foreground_depth_m: 1.5,
+            wide_face_depth_m: 2.0,
+            wide_face_width_m: 0.5,
+            wide_face_gap_m: 0.21,
             caution_sigmas: 2.0,
             min_range_m: 0.1,
             repulsive_gain_m2: 20.0,
@@ -352,6 +369,24 @@ impl PlannerConfig {
                 "foreground_depth_m",
                 self.foreground_depth_m,
                 Open(0.0),
+                Closed(20.0),
+            ),
+            (
+                "wide_face_depth_m",
+                self.wide_face_depth_m,
+                Closed(self.foreground_depth_m),
+                Closed(20.0),
+            ),
+            (
+                "wide_face_width_m",
+                self.wide_face_width_m,
+                Open(0.0),
+                Closed(20.0),
+            ),
+            (
+                "wide_face_gap_m",
+                self.wide_face_gap_m,
+                Closed(0.0),
                 Closed(20.0),
             ),
             (
@@ -612,6 +647,44 @@ fn cautious_depth_m(depth_m: f32, sigma_m: f32, caution_sigmas: f64) -> Option<f
     valid.then_some(depth_m - caution_sigmas * sigma_m)
 }
 
+/// Calls `visit` with each face along one row of cautious depths: a span of pixels nearer
+/// than `near_m` from its first to its last, where no gap between them is as wide as
+/// `gap_m` at the span's nearest depth, and that nearest depth, m. `pixel_slope`: 1/f_x.
+fn for_each_face(
+    cautious_m: &[Option<f64>],
+    near_m: f64,
+    gap_m: f64,
+    pixel_slope: f64,
+    mut visit: impl FnMut(std::ops::Range<usize>, f64),
+) {
+    let is_near = |z: &Option<f64>| z.is_some_and(|z_m| z_m < near_m);
+    let mut face: Option<(std::ops::Range<usize>, f64)> = None;
+    let mut start = 0;
+    for run in cautious_m.chunk_by(|a, b| is_near(a) == is_near(b)) {
+        let end = start + run.len();
+        if is_near(&run[0]) {
+            let run_m = run.iter().flatten().fold(f64::INFINITY, |a, &z| a.min(z));
+            face = match face {
+                Some((columns, face_m))
+                    if ((start - columns.end) as f64 * pixel_slope * face_m.min(run_m)) < gap_m =>
+                {
+                    Some((columns.start..end, face_m.min(run_m)))
+                }
+                done => {
+                    if let Some((columns, face_m)) = done {
+                        visit(columns, face_m);
+                    }
+                    Some((start..end, run_m))
+                }
+            };
+        }
+        start = end;
+    }
+    if let Some((columns, face_m)) = face {
+        visit(columns, face_m);
+    }
+}
+
 /// The potential-field planner. It keeps its scratch buffers and its last command, so a
 /// planner allocates nothing per frame after its first free-space search.
 #[derive(Debug, Clone)]
@@ -628,6 +701,10 @@ pub struct Planner {
     labels: Vec<u32>,
     /// Free-space search: flood-fill stack; each pixel enters it at most once.
     stack: Vec<usize>,
+    /// Depth mode: each pixel's cautious depth, row-major.
+    cautious_m: Vec<Option<f64>>,
+    /// Depth mode: the depth nearer than which each pixel is foreground, row-major.
+    foreground_from_m: Vec<f64>,
     /// The last command, FRD m/s.
     previous_frd: [f64; 3],
     /// The command before `previous_frd`, FRD m/s, which the vehicle still flies for
@@ -675,6 +752,8 @@ impl Planner {
             central_columns: central_range(intrinsics.width_px, config.central_window_fraction),
             labels: Vec::new(),
             stack: Vec::new(),
+            cautious_m: Vec::new(),
+            foreground_from_m: Vec::new(),
             previous_frd: [0.0; 3],
             earlier_frd: [0.0; 3],
             previous_yaw_radps: 0.0,
@@ -909,7 +988,45 @@ impl Planner {
         limits
     }
 
+    /// Fills `cautious_m` and `foreground_from_m` for `map`: Z_F, or the wide-face depth
+    /// along each row's runs of pixels nearer than it that span `wide_face_width_m`.
+    fn classify_depths(&mut self, map: &DepthMap) {
+        let config = &self.config;
+        self.cautious_m.clear();
+        self.cautious_m.extend(
+            map.depth_m
+                .iter()
+                .zip(&map.sigma_m)
+                .map(|(&depth_m, &sigma_m)| {
+                    cautious_depth_m(depth_m, sigma_m, config.caution_sigmas)
+                }),
+        );
+        self.foreground_from_m.clear();
+        self.foreground_from_m
+            .resize(self.cautious_m.len(), config.foreground_depth_m);
+        let wide_m = config.wide_face_depth_m;
+        if wide_m <= config.foreground_depth_m {
+            return;
+        }
+        let (width, pixel_slope) = (map.depth_m.ncols(), 1.0 / self.intrinsics.fx_px);
+        let rows = self.cautious_m.chunks(width);
+        for (cautious, from) in rows.zip(self.foreground_from_m.chunks_mut(width)) {
+            for_each_face(
+                cautious,
+                wide_m,
+                config.wide_face_gap_m,
+                pixel_slope,
+                |columns, nearest_m| {
+                    if columns.len() as f64 * pixel_slope * nearest_m >= config.wide_face_width_m {
+                        from[columns].fill(wide_m);
+                    }
+                },
+            );
+        }
+    }
+
     fn depth_scene(&mut self, map: &DepthMap) -> Scene {
+        self.classify_depths(map);
         let config = &self.config;
         let mut scene = Scene {
             foreground_pixels: 0,
@@ -922,32 +1039,35 @@ impl Planner {
         let mut free_pixels = 0usize;
         let mut nearest_central_m = f64::INFINITY;
         let mut push = [0.0f64; 2];
-        let rows = map.depth_m.rows().into_iter().zip(map.sigma_m.rows());
-        for (row, (depths, sigmas)) in rows.enumerate() {
-            for (column, (&depth_m, &sigma_m)) in depths.iter().zip(sigmas).enumerate() {
-                let Some(cautious_m) = cautious_depth_m(depth_m, sigma_m, config.caution_sigmas)
-                else {
-                    continue;
-                };
-                if cautious_m >= config.foreground_depth_m {
-                    free_pixels += 1;
-                    continue;
-                }
-                scene.foreground_pixels += 1;
-                if self.is_central(row, column) {
-                    scene.central_pixels += 1;
-                    nearest_central_m = nearest_central_m.min(cautious_m);
-                }
-                let z_m = cautious_m.max(config.min_range_m);
-                scene.nearest_m = Some(scene.nearest_m.map_or(z_m, |n: f64| n.min(z_m)));
-                // The push of point p = z·(x/z, y/z, 1) is −(p/z)/z²: depth rather than range
-                // makes a frontoparallel wall push evenly (range differs by < 3 % in the
-                // 22° field) and keeps the lateral push linear in the image offset, so an
-                // obstacle at one depth is always dodged away from its centroid.
-                let weight = 1.0 / (z_m * z_m);
-                push[0] -= self.column_slope[column] * weight;
-                push[1] -= self.row_slope[row] * weight;
+        let width = map.depth_m.ncols();
+        let pixels = self
+            .cautious_m
+            .iter()
+            .zip(&self.foreground_from_m)
+            .enumerate();
+        for (index, (&cautious_m, &foreground_from_m)) in pixels {
+            let Some(cautious_m) = cautious_m else {
+                continue;
+            };
+            if cautious_m >= foreground_from_m {
+                free_pixels += 1;
+                continue;
             }
+            let (row, column) = (index / width, index % width);
+            scene.foreground_pixels += 1;
+            if self.is_central(row, column) {
+                scene.central_pixels += 1;
+                nearest_central_m = nearest_central_m.min(cautious_m);
+            }
+            let z_m = cautious_m.max(config.min_range_m);
+            scene.nearest_m = Some(scene.nearest_m.map_or(z_m, |n: f64| n.min(z_m)));
+            // The push of point p = z·(x/z, y/z, 1) is −(p/z)/z²: depth rather than range
+            // makes a frontoparallel wall push evenly (range differs by < 3 % in the
+            // 22° field) and keeps the lateral push linear in the image offset, so an
+            // obstacle at one depth is always dodged away from its centroid.
+            let weight = 1.0 / (z_m * z_m);
+            push[0] -= self.column_slope[column] * weight;
+            push[1] -= self.row_slope[row] * weight;
         }
         let pixels = map.depth_m.len() as f64;
         scene.dodge = push.map(|p| config.repulsive_gain_m2 * p / pixels);
@@ -958,16 +1078,18 @@ impl Planner {
         // to bound the push, not to hide how near the obstacle is.
         scene.brake = free_pixels == 0 || nearest_central_m < config.brake_distance_m;
         if free_pixels > 0 && self.limit_share(scene.dodge) < WEAK_DODGE_SHARE {
-            let (caution_sigmas, foreground_depth_m) =
-                (config.caution_sigmas, config.foreground_depth_m);
+            let (cautious_m, foreground_from_m) = (
+                std::mem::take(&mut self.cautious_m),
+                std::mem::take(&mut self.foreground_from_m),
+            );
             let free = |row: usize, column: usize| {
-                let (depth_m, sigma_m) = (map.depth_m[[row, column]], map.sigma_m[[row, column]]);
-                cautious_depth_m(depth_m, sigma_m, caution_sigmas)
-                    .is_some_and(|z_m| z_m >= foreground_depth_m)
+                let index = row * width + column;
+                cautious_m[index].is_some_and(|z_m| z_m >= foreground_from_m[index])
             };
             if let Some(dodge) = self.free_space_dodge(free, 0.0) {
                 scene.dodge = dodge;
             }
+            (self.cautious_m, self.foreground_from_m) = (cautious_m, foreground_from_m);
         }
         scene
     }

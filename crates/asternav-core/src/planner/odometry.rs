@@ -586,10 +586,11 @@ pub(super) mod tests {
         use crate::planner::PlannerConfig;
         let drift_mps = 0.08;
         for visual_odometry in [true, false] {
-            // Z_F 0.5 m: the poles, 2.3 m ahead and nearer than 1.3 m only after 2 s, are
-            // never dodged, so any sideways command is the course hold's.
+            // Z_F 0.5 m, faces too: the poles, 2.3 m ahead and nearer than 1.3 m only after
+            // 2 s, are never dodged, so any sideways command is the course hold's.
             let config = PlannerConfig {
                 foreground_depth_m: 0.5,
+                wide_face_depth_m: 0.5,
                 brake_distance_m: 0.3,
                 smoothing_time_s: 0.0,
                 max_accel_mps2: 100.0,
@@ -615,9 +616,12 @@ pub(super) mod tests {
         // dodges between them at up to 0.2 m/s once they read nearer than Z_F. Without
         // drift the vehicle flies exactly the modelled response to each command, a frame
         // late, so every alignment finds no shift. A model that had each command act at
-        // once reads the lag of each change of speed as an error (0.007 m/s here).
+        // once reads the lag of each change of speed as an error (0.007 m/s here). The
+        // 0.15 m between the poles would join them into one face, dodged from further and
+        // with no way between; dodged as poles, they keep the dodge this test measures.
         let config = crate::planner::PlannerConfig {
             max_lateral_mps: 0.2,
+            wide_face_depth_m: crate::planner::PlannerConfig::default().foreground_depth_m,
             lateral_within_view: false,
             ..crate::planner::PlannerConfig::default()
         };

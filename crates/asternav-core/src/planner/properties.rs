@@ -23,6 +23,9 @@ prop_compose! {
     fn configs()(
         forward_speed_mps in open_closed(0.0, 10.0),
         foreground_depth_m in open_closed(0.0, 20.0),
+        wide_face_share in closed(0.0, 1.0),
+        wide_face_width_m in open_closed(0.0, 20.0),
+        wide_face_gap_m in closed(0.0, 20.0),
         caution_sigmas in closed(0.0, 10.0),
         min_range_share in open_closed(0.0, 1.0),
         repulsive_gain_m2 in closed(0.0, 1e4),
@@ -47,6 +50,9 @@ prop_compose! {
         PlannerConfig {
             forward_speed_mps,
             foreground_depth_m,
+            wide_face_depth_m: foreground_depth_m + wide_face_share * (20.0 - foreground_depth_m),
+            wide_face_width_m,
+            wide_face_gap_m,
             caution_sigmas,
             min_range_m: (min_range_share * foreground_depth_m).max(f64::MIN_POSITIVE),
             repulsive_gain_m2,
@@ -347,8 +353,9 @@ proptest! {
             let sigma_m = plane(height, width, &sigma, &[]);
             let mut depth_m = plane(height, width, &depth, &depth_regions);
             for ((row, column), depth_m) in depth_m.indexed_iter_mut() {
-                // The free half: beyond Z_F even after the caution margin.
-                let free_m = config.foreground_depth_m
+                // The free half: beyond Z_F, and any face's depth, even after the caution
+                // margin.
+                let free_m = config.wide_face_depth_m
                     + config.caution_sigmas * f64::from(sigma_m[[row, column]])
                     + f64::from(beyond_m);
                 if !side.contains(row, column, height, width) {

@@ -402,11 +402,12 @@ fn open_and_empty_scenes_converge_to_cruise_straight_ahead() {
 
 #[test]
 fn uncertainty_makes_the_planner_more_cautious() {
-    let depth = Array2::from_elem((48, 64), 2.0);
-    // Z_F = 1.5 m, two sigmas of caution: 2.0 − 2·0.1 is beyond it, 2.0 − 2·0.5 is not.
+    let depth = Array2::from_elem((48, 64), 2.5);
+    // Z_F = 1.5 m (2.0 m for a face), two sigmas of caution: 2.5 − 2·0.1 is beyond both,
+    // 2.5 − 2·0.75 is not.
     let sure = plan_depth(&depth_map(depth.clone(), 0.1));
     assert_eq!(sure.foreground_fraction, 0.0);
-    let unsure = plan_depth(&depth_map(depth.clone(), 0.5));
+    let unsure = plan_depth(&depth_map(depth.clone(), 0.75));
     assert_eq!(unsure.foreground_fraction, 1.0);
     assert_eq!(unsure.nearest_foreground_m, Some(1.0));
     // Nothing is free any more, so the planner stops instead of creeping on.
@@ -418,9 +419,95 @@ fn uncertainty_makes_the_planner_more_cautious() {
     };
     let mut trusting = Planner::new(config, intrinsics()).unwrap();
     let plan = trusting
-        .plan(PlannerInput::Depth(&depth_map(depth, 0.5)), 0.05)
+        .plan(PlannerInput::Depth(&depth_map(depth, 0.75)), 0.05)
         .unwrap();
     assert_eq!(plan.foreground_fraction, 0.0);
+}
+
+/// Open space with columns `columns` of every row at `depth_m`, exact.
+fn band_scene(columns: std::ops::Range<usize>, depth_m: f32) -> DepthMap {
+    let mut depth = open_scene();
+    depth.slice_mut(s![.., columns]).fill(depth_m);
+    depth_map(depth, 0.0)
+}
+
+#[test]
+fn a_face_wider_than_the_default_width_is_dodged_from_the_wide_face_depth() {
+    // At 1.8 m, beyond Z_F = 1.5 m but nearer than 2.0 m, 28 columns of 1/100 rad each span
+    // 28 · 0.01 · 1.8 = 0.504 m: a face, and foreground.
+    let face = plan_depth(&band_scene(0..28, 1.8));
+    assert!(
+        close(face.foreground_fraction, 28.0 / 64.0, 1e-9),
+        "{face:?}"
+    );
+    assert!(
+        close(face.nearest_foreground_m.unwrap(), 1.8, 1e-6),
+        "{face:?}"
+    );
+    // Per row Σ_{u<28} (31.5 − u)/100 = 5.04; 48 rows at 1/1.8² over 3072 px, times the
+    // gain 20 and the cruise 0.5 m/s.
+    let right = 5.04 * 48.0 / (1.8 * 1.8) / 3072.0 * 20.0 * 0.5;
+    assert!(close(face.target.right_mps, right, 1e-6), "{face:?}");
+    // 27 columns span 0.486 m, under 0.5 m: a trunk, passed from Z_F on.
+    let trunk = plan_depth(&band_scene(0..27, 1.8));
+    assert_eq!(trunk.foreground_fraction, 0.0, "{trunk:?}");
+    assert_eq!(trunk.target.right_mps, 0.0, "{trunk:?}");
+    // Nor does a face at 2.0 m count, or any face once the wide-face depth is Z_F's.
+    assert_eq!(plan_depth(&band_scene(0..64, 2.0)).foreground_fraction, 0.0);
+    let config = PlannerConfig {
+        wide_face_depth_m: 1.5,
+        ..unheld()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let plan = planner
+        .plan(PlannerInput::Depth(&band_scene(0..28, 1.8)), 0.05)
+        .unwrap();
+    assert_eq!(plan.foreground_fraction, 0.0, "{plan:?}");
+}
+
+#[test]
+fn a_slit_narrower_than_the_drone_does_not_split_a_face() {
+    // Two 25-column halves at 1.8 m span 0.45 m each, under the 0.5 m of a face; the 3
+    // columns between them are 0.054 m wide there, under the drone's 0.21 m, so together they
+    // make one face of 53 columns (0.954 m).
+    let mut depth = open_scene();
+    depth.slice_mut(s![.., 4..29]).fill(1.8);
+    depth.slice_mut(s![.., 32..57]).fill(1.8);
+    let map = depth_map(depth, 0.0);
+    let plan = plan_depth(&map);
+    assert!(
+        close(plan.foreground_fraction, 50.0 / 64.0, 1e-9),
+        "{plan:?}"
+    );
+    let config = PlannerConfig {
+        wide_face_gap_m: 0.0,
+        ..unheld()
+    };
+    let mut planner = Planner::new(config, intrinsics()).unwrap();
+    let plan = planner.plan(PlannerInput::Depth(&map), 0.05).unwrap();
+    assert_eq!(plan.foreground_fraction, 0.0, "{plan:?}");
+}
+
+#[test]
+fn faces_join_across_gaps_narrower_than_the_gap_at_their_nearest_depth() {
+    // f = 100 px: a column at 1 m is 0.01 m wide.
+    let mut row = vec![Some(3.0); 64];
+    row[2..10].fill(Some(1.0));
+    // 20 columns, 0.2 m at 1.0 m: joined. An invalid pixel is a gap of one column.
+    row[30..40].fill(Some(1.2));
+    row[35] = None;
+    // 22 columns, 0.22 m at the face's 1.0 m: not joined, though 0.33 m at 1.5 m would be.
+    row[62..64].fill(Some(1.5));
+    let mut faces = Vec::new();
+    for_each_face(&row, 2.0, 0.21, 0.01, |columns, nearest_m| {
+        faces.push((columns, nearest_m));
+    });
+    assert_eq!(faces, [(2..40, 1.0), (62..64, 1.5)]);
+    // Nothing nearer than the face depth: no face; with no gap allowed, every run is one.
+    for_each_face(&row, 0.5, 0.21, 0.01, |_, _| panic!("a face at 0.5 m"));
+    let mut runs = Vec::new();
+    for_each_face(&row, 2.0, 0.0, 0.01, |columns, _| runs.push(columns));
+    assert_eq!(runs, [2..10, 30..35, 36..40, 62..64]);
 }
 
 #[test]
@@ -448,6 +535,27 @@ fn config_errors_name_the_key_and_its_range() {
             "foreground_depth_m",
             PlannerConfig {
                 foreground_depth_m: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "wide_face_depth_m",
+            PlannerConfig {
+                wide_face_depth_m: 1.0,
+                ..d()
+            },
+        ),
+        (
+            "wide_face_width_m",
+            PlannerConfig {
+                wide_face_width_m: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "wide_face_gap_m",
+            PlannerConfig {
+                wide_face_gap_m: -0.1,
                 ..d()
             },
         ),
@@ -559,6 +667,14 @@ fn config_errors_name_the_key_and_its_range() {
     .validate()
     .unwrap_err();
     assert!(err.to_string().contains("(0, 1.5], got 1.6"), "{err}");
+    // Nor can a face be foreground only from nearer than anything else is.
+    let err = PlannerConfig {
+        wide_face_depth_m: 1.4,
+        ..PlannerConfig::default()
+    }
+    .validate()
+    .unwrap_err();
+    assert!(err.to_string().contains("[1.5, 20], got 1.4"), "{err}");
     assert_eq!(PlannerConfig::default().validate(), Ok(()));
 }
 
