@@ -649,7 +649,8 @@ fn cautious_depth_m(depth_m: f32, sigma_m: f32, caution_sigmas: f64) -> Option<f
 
 /// Calls `visit` with each face along one row of cautious depths: a span of pixels nearer
 /// than `near_m` from its first to its last, where no gap between them is as wide as
-/// `gap_m` at the span's nearest depth, and that nearest depth, m. `pixel_slope`: 1/f_x.
+/// `gap_m` at the nearest depth of the runs of near pixels on either side of it, and the
+/// span's nearest depth, m. `pixel_slope`: 1/f_x.
 fn for_each_face(
     cautious_m: &[Option<f64>],
     near_m: f64,
@@ -657,28 +658,38 @@ fn for_each_face(
     pixel_slope: f64,
     mut visit: impl FnMut(std::ops::Range<usize>, f64),
 ) {
-    let is_near = |z: &Option<f64>| z.is_some_and(|z_m| z_m < near_m);
+    // The face so far (its columns and nearest depth) and the run of near pixels still open
+    // (its first column and nearest depth); one column past the row closes the last run.
     let mut face: Option<(std::ops::Range<usize>, f64)> = None;
-    let mut start = 0;
-    for run in cautious_m.chunk_by(|a, b| is_near(a) == is_near(b)) {
-        let end = start + run.len();
-        if is_near(&run[0]) {
-            let run_m = run.iter().flatten().fold(f64::INFINITY, |a, &z| a.min(z));
-            face = match face {
-                Some((columns, face_m))
-                    if ((start - columns.end) as f64 * pixel_slope * face_m.min(run_m)) < gap_m =>
-                {
-                    Some((columns.start..end, face_m.min(run_m)))
-                }
-                done => {
-                    if let Some((columns, face_m)) = done {
-                        visit(columns, face_m);
+    let mut run: Option<(usize, f64)> = None;
+    for column in 0..=cautious_m.len() {
+        let near = cautious_m
+            .get(column)
+            .copied()
+            .flatten()
+            .filter(|&z_m| z_m < near_m);
+        run = match (near, run) {
+            (Some(z_m), Some((start, run_m))) => Some((start, run_m.min(z_m))),
+            (Some(z_m), None) => Some((column, z_m)),
+            (None, Some((start, run_m))) => {
+                face = Some(match face.take() {
+                    Some((columns, face_m))
+                        if ((start - columns.end) as f64 * pixel_slope * face_m.min(run_m))
+                            < gap_m =>
+                    {
+                        (columns.start..column, face_m.min(run_m))
                     }
-                    Some((start..end, run_m))
-                }
-            };
-        }
-        start = end;
+                    done => {
+                        if let Some((columns, face_m)) = done {
+                            visit(columns, face_m);
+                        }
+                        (start..column, run_m)
+                    }
+                });
+                None
+            }
+            (None, None) => None,
+        };
     }
     if let Some((columns, face_m)) = face {
         visit(columns, face_m);
