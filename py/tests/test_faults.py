@@ -254,7 +254,8 @@ def test_nan_frames_hold_at_once_and_constant_frames_give_bounded_commands(
 def slow_model(path: Path, *, iterations: int, bright_iterations: int = 0) -> Path:
     """A model with the shipped model's interface and metadata that loops a 384 x 384 MatMul
     ``iterations`` times per frame (``iterations + bright_iterations`` on a frame whose mean
-    exceeds 0.9), then answers a flat 2 m wall-free depth: background everywhere."""
+    exceeds 0.9), then answers a flat depth of 2.5 m, the shipped model's far limit, as it
+    reads open space: beyond Z_F and the wide-face depth, background everywhere."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -268,7 +269,7 @@ def slow_model(path: Path, *, iterations: int, bright_iterations: int = 0) -> Pa
         numpy_helper.from_array(np.array(iterations, dtype=np.int64), "iterations"),
         numpy_helper.from_array(np.array(bright_iterations, dtype=np.int64), "bright_extra"),
         numpy_helper.from_array(np.array(0.0, dtype=np.float32), "zero"),
-        numpy_helper.from_array(np.array(2.0, dtype=np.float32), "depth_m"),
+        numpy_helper.from_array(np.array(2.5, dtype=np.float32), "depth_m"),
         numpy_helper.from_array(np.array(-6.0, dtype=np.float32), "log_variance_value"),
     ]
     body = helper.make_graph(
@@ -369,7 +370,7 @@ def test_the_slow_model_keeps_the_interface_and_costs_what_it_is_built_for(
     dark = np.full((1, 1, 288, 384), 0.2, np.float32)
     depth, log_variance = session.run(["depth", "log_variance"], {"image": dark})
     assert depth.shape == log_variance.shape == (1, 1, 288, 384)
-    assert np.all(depth == 2.0)
+    assert np.all(depth == 2.5)
     assert np.all(log_variance == -6.0)
     # NaN pixels reach the outputs, as in any network.
     spoiled = dark.copy()

@@ -178,10 +178,14 @@ def test_true_depth_flies_the_planner_alone_past_the_wall(tmp_path: Path) -> Non
 def test_flight_parameters_come_from_a_file_and_bad_keys_are_named(tmp_path: Path) -> None:
     scene = wall_scene(tmp_path / "wall.json")
     calm = calm_air(tmp_path / "calm.toml", "max_time_s = 3.0\n")
+    # The box's 0.6 m face is a wide face, dodged from 2.0 m; here it waits for Z_F as any
+    # obstacle does, so the first frames ask for no sidestep.
+    faces_at_z_f = tmp_path / "faces-at-z-f.toml"
+    faces_at_z_f.write_text("[planner]\nwide_face_depth_m = 1.5\n")
     report = tmp_path / "report"
     done = eval_flight(
         "--scene", str(scene), "--runs", "1", "--true-depth", "--flight-params", str(calm),
-        "--report", str(report),
+        "--config", str(faces_at_z_f), "--report", str(report),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     record = json.loads((report / "flights.json").read_text())
