@@ -8,7 +8,10 @@
 //! - **Depth** ([`DepthMap`], AsterNet): a pixel is foreground when its depth minus
 //!   `caution_sigmas` standard deviations is nearer than Z_F. Each foreground pixel, back
 //!   projected to a point p at that cautious depth z, pushes with −(p / z) / z²; the summed
-//!   push, per pixel of the frame, is added to a unit pull straight ahead.
+//!   push, per pixel of the frame, is added to a unit pull straight ahead. A face, a row's
+//!   span wider than `wide_face_width_m` nearer than `wide_face_depth_m` (gaps the drone
+//!   cannot pass do not break it), is foreground from that depth on, since a wall needs a
+//!   climb or a long sidestep begun while its edge is still in view.
 //! - **Foreground mask** (the classical DoG path): when the central window holds
 //!   foreground, steer toward the centroid of the largest free region (PeAR's rule). A
 //!   free region of no more than `min_foreground_fraction` of the frame is a speck of the
@@ -18,7 +21,7 @@
 //! The push alone has a blind spot: a centred, symmetric obstacle pushes equally both ways
 //! and cancels. So in depth mode, when the central window is blocked and the push is weaker
 //! than [`WEAK_DODGE_SHARE`] of the limits, the planner steers by PeAR's rule too, over the
-//! pixels seen beyond Z_F. Whenever it steers by free space (either mode) and that steer is
+//! pixels seen free (beyond Z_F, or a face's depth). Whenever it steers by free space (either mode) and that steer is
 //! weak as well, it sidesteps at least that share of `max_lateral_mps` toward the free
 //! centroid's side, to the right on an exact tie, so no scene leaves it creeping straight
 //! into an obstacle. With the centre blocked and no free pixel at all, or foreground in the
