@@ -652,29 +652,34 @@ fn config_errors_name_the_key_and_its_range() {
         );
         assert!(err.to_string().contains("must be in"), "{err}");
     }
-    let err = PlannerConfig {
-        min_foreground_fraction: 1.0,
-        ..PlannerConfig::default()
+    // The message gives the range and the value. The brake distance cannot lie beyond the
+    // Z_F that defines foreground, nor can a face count only from nearer than all else does.
+    for (config, message) in [
+        (
+            PlannerConfig {
+                min_foreground_fraction: 1.0,
+                ..d()
+            },
+            "[0, 1), got 1",
+        ),
+        (
+            PlannerConfig {
+                brake_distance_m: 1.6,
+                ..d()
+            },
+            "(0, 1.5], got 1.6",
+        ),
+        (
+            PlannerConfig {
+                wide_face_depth_m: 1.4,
+                ..d()
+            },
+            "[1.5, 20], got 1.4",
+        ),
+    ] {
+        let err = config.validate().unwrap_err();
+        assert!(err.to_string().contains(message), "{err}");
     }
-    .validate()
-    .unwrap_err();
-    assert!(err.to_string().contains("[0, 1), got 1"), "{err}");
-    // The brake distance cannot lie beyond the foreground depth that defines foreground.
-    let err = PlannerConfig {
-        brake_distance_m: 1.6,
-        ..PlannerConfig::default()
-    }
-    .validate()
-    .unwrap_err();
-    assert!(err.to_string().contains("(0, 1.5], got 1.6"), "{err}");
-    // Nor can a face be foreground only from nearer than anything else is.
-    let err = PlannerConfig {
-        wide_face_depth_m: 1.4,
-        ..PlannerConfig::default()
-    }
-    .validate()
-    .unwrap_err();
-    assert!(err.to_string().contains("[1.5, 20], got 1.4"), "{err}");
     assert_eq!(PlannerConfig::default().validate(), Ok(()));
 }
 
