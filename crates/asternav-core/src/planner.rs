@@ -213,8 +213,9 @@ pub struct PlannerConfig {
     /// under the 0.58 m that the default camera's ±11° view spans at 1.5 m, so a face that
     /// fills the view there counts, and over a 0.4 m trunk.
     pub wide_face_width_m: f64,
-    /// Depth mode: a gap narrower than this, at the face's nearest depth, does not break a
-    /// face: the drone cannot pass it, m, [0, 20]. The default is the paper's 210 mm drone.
+    /// Depth mode: a gap narrower than this, at the nearer of the depths on either side of
+    /// it, does not break a face: the drone cannot pass it, m, [0, 20]. The default is the
+    /// paper's 210 mm drone.
     pub wide_face_gap_m: f64,
     /// Depth mode: how many standard deviations a depth is moved nearer before the Z_F test,
     /// so unsure pixels count as nearer, [0, 10]. AsterNet is least sure of dark and thin
